@@ -1,0 +1,157 @@
+"""The lockstep flight: physics at 1 kHz, autopilot at 500 Hz, phone at 200 Hz, camera at 30 Hz, Vicon at 200 Hz.
+
+Everything advances on one simulated clock, so a run is a pure function of its configuration and seed.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+import pybullet as pb
+
+from bridge.pipe import pipe_pair
+from control import so3
+from control.params import QuadrotorParams
+from phonepilot.phone import Phone, StateEstimate
+from phonepilot.seeds import sensor_rng
+from sim.autopilot import Autopilot, AutopilotOptions
+from sim.imu import ImuModel, ImuOptions
+from sim.vehicle import Vehicle, new_physics_client
+from sim.vicon import Vicon, ViconOptions
+
+
+@dataclass
+class FlightLog:
+    """Per control step (200 Hz) arrays, filled by the runner; see :meth:`as_arrays`."""
+
+    rows: dict = field(default_factory=lambda: {k: [] for k in (
+        "t", "p_w", "v_w", "q_wxyz", "omega_b", "p_d", "v_d", "a_d", "yaw_d", "q_d", "phase", "thrust",
+        "tilt_deg", "motor_f", "vicon_p", "vicon_q")})
+
+    def append(self, **kw) -> None:
+        for k, v in kw.items():
+            self.rows[k].append(v)
+
+    def as_arrays(self) -> dict[str, np.ndarray]:
+        return {k: np.asarray(v) for k, v in self.rows.items()}
+
+
+@dataclass
+class FlightResult:
+    log: dict[str, np.ndarray]
+    phase_names: list[str]
+    completed: bool
+    crashed: bool
+    crash_reason: str
+    sim_duration_s: float
+    wall_s: float
+    camera_frames: list = field(default_factory=list)
+    stats: dict = field(default_factory=dict)
+
+
+PHASES = ["ground", "takeoff", "hover", "track", "land", "done"]
+
+
+class LockstepFlight:
+    """Builds the world, the vehicle, the autopilot and the phone; runs a mission to the end.
+
+    room_builder(client, seed) -> room or None (an object with ``contains(p_w, margin)``).
+    camera: an object with ``rate_hz`` and ``capture(frame_index, t, R_wb, p_wb)`` or None.
+    """
+
+    def __init__(self, mission, seed: int, params: QuadrotorParams = QuadrotorParams(),
+                 position_gains=None, autopilot_options: AutopilotOptions = AutopilotOptions(),
+                 room_builder: Callable | None = None, camera_factory: Callable | None = None,
+                 physics_hz: float = 1000.0, control_hz: float = 200.0, motor_lag: bool = True,
+                 p0_w=None, phone_imu: ImuOptions = ImuOptions(), vicon: ViconOptions = ViconOptions()):
+        self.mission = mission
+        self.params = params
+        self.dt = 1.0 / physics_hz
+        self.client = new_physics_client(self.dt)
+        self.room = room_builder(self.client, seed) if room_builder else None
+        if p0_w is None:
+            p0 = mission.sample(0.0).p_w.copy()
+            p0[2] = -0.04 - 1e-3  # resting on the floor: half the frame's height
+        else:
+            p0 = np.asarray(p0_w, float)
+        self.vehicle = Vehicle(self.client, params, p0, mission.sample(0.0).yaw, self.dt, motor_lag)
+        link_phone, link_ap = pipe_pair()
+        self.autopilot = Autopilot(params, link_ap, sensor_rng(seed, "autopilot_imu"), autopilot_options,
+                                   R0_wb=self.vehicle.state.R_wb)
+        kwargs = {} if position_gains is None else {"gains": position_gains}
+        self.phone = Phone(params, mission, link_phone, **kwargs)
+        self.phone_imu = ImuModel(phone_imu, sensor_rng(seed, "phone_imu"))
+        self.vicon = Vicon(vicon, sensor_rng(seed, "vicon"))
+        self.camera = camera_factory(self.client, self.room, seed) if camera_factory else None
+        self.ap_every = int(round(physics_hz / autopilot_options.rate_hz))
+        self.ctrl_every = int(round(physics_hz / control_hz))
+        self.physics_hz = physics_hz
+
+    def run(self, progress: Callable[[float, float], None] | None = None,
+            duration: float | None = None) -> FlightResult:
+        T = self.mission.duration if duration is None else duration
+        n_steps = int(math.ceil(T * self.physics_hz))
+        log = FlightLog()
+        veh, ap, phone = self.vehicle, self.autopilot, self.phone
+        crashed, reason = False, ""
+        cam = self.camera
+        next_frame, frame_idx = 0.0, 0
+        frames = []
+        wall0 = time.perf_counter()
+        state = veh.state
+        for k in range(n_steps):
+            t = k * self.dt
+            if k % self.ctrl_every == 0:
+                est = StateEstimate(t, state.p_w, state.v_w, state.R_wb, state.a_w)
+                d, cmd, phase = phone.step(est)
+                vs = self.vicon.measure(t, state.p_w, state.R_wb)
+                log.append(t=t, p_w=state.p_w, v_w=state.v_w, q_wxyz=so3.rot_to_quat(state.R_wb),
+                           omega_b=state.omega_b, p_d=d.p_w, v_d=d.v_w, a_d=d.a_w, yaw_d=d.yaw,
+                           q_d=so3.rot_to_quat(cmd.R_c) if cmd is not None else so3.rot_to_quat(
+                               so3.from_euler_zyx(0.0, 0.0, d.yaw)),
+                           phase=PHASES.index(phase), thrust=cmd.thrust if cmd is not None else 0.0,
+                           tilt_deg=math.degrees(so3.tilt(state.R_wb)), motor_f=veh.motors.f.copy(),
+                           vicon_p=vs.p_wb, vicon_q=vs.q_wb_wxyz)
+                if progress is not None and k % (self.ctrl_every * 200) == 0:
+                    progress(t, T)
+            if cam is not None and t >= next_frame - 1e-9:
+                frames.append(cam.capture(frame_idx, t, state.R_wb, state.p_w))
+                frame_idx += 1
+                next_frame = frame_idx / cam.rate_hz
+            if k % self.ap_every == 0:
+                veh.command_motors(ap.step(t, state.specific_force_b, state.omega_b))
+            veh.apply_forces()
+            pb.stepSimulation(physicsClientId=self.client)
+            state = veh.after_step()
+            if k % 10 == 0:
+                crashed, reason = self._crash_check(state)
+                if crashed:
+                    break
+        wall = time.perf_counter() - wall0
+        arrays = log.as_arrays()
+        completed = (not crashed) and n_steps * self.dt >= self.mission.duration - 1e-6
+        if cam is not None and hasattr(cam, "close"):
+            cam.close()
+        return FlightResult(arrays, PHASES, completed, crashed, reason, state.t, wall, frames,
+                            {"mavlink_bad_packets": ap.endpoint.bad_packets,
+                             "mavlink_received": ap.endpoint.received})
+
+    def _crash_check(self, s) -> tuple[bool, str]:
+        if not np.all(np.isfinite(s.p_w)):
+            return True, "non-finite state"
+        if self.room is not None and not self.room.contains(s.p_w, 0.05):
+            return True, f"left the room at p_w = {np.round(s.p_w, 2).tolist()}"
+        if s.R_wb[2, 2] < 0.0 and -s.p_w[2] < 0.3:
+            return True, "upside down near the floor"
+        if s.p_w[2] > 0.5:
+            return True, "fell through the floor"
+        return False, ""
+
+    def close(self) -> None:
+        try:
+            pb.disconnect(self.client)
+        except pb.error:
+            pass

@@ -1,0 +1,84 @@
+"""IMU model of eqs. (9)-(10): scale/misalignment, turn-on bias, bias random walk, white noise.
+
+    y_a = A_a f_b + b_a + n_a,   f_b = R_wb^T (a_w - g e3)   (specific force, body FRD)
+    y_g = A_g omega_b + b_g + n_g
+
+Densities follow the Kalibr convention: white noise per sample = density / sqrt(dt),
+bias random-walk step per sample = density * sqrt(dt).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class ImuOptions:
+    """Noise model of one IMU. Defaults: the phone's MPU-6500 class IMU (DESIGN.md)."""
+
+    rate_hz: float = 200.0
+    """Sample rate [Hz]."""
+    gyro_noise_density: float = 1.7e-4
+    """Gyroscope white noise [rad/s/sqrt(Hz)]."""
+    accel_noise_density: float = 2.9e-3
+    """Accelerometer white noise [m/s^2/sqrt(Hz)]."""
+    gyro_bias_walk: float = 2e-5
+    """Gyroscope bias random walk [rad/s^2/sqrt(Hz)]."""
+    accel_bias_walk: float = 3e-3
+    """Accelerometer bias random walk [m/s^3/sqrt(Hz)]."""
+    gyro_turn_on_bias: float = 5e-3
+    """Std of the gyroscope's turn-on bias, per axis [rad/s]."""
+    accel_turn_on_bias: float = 0.05
+    """Std of the accelerometer's turn-on bias, per axis [m/s^2]."""
+    scale_misalignment: float = 5e-3
+    """Std of each entry of A - I (scale on the diagonal, non-orthogonality off it) [-]."""
+
+    @staticmethod
+    def autopilot() -> "ImuOptions":
+        """The autopilot board's IMU: 500 Hz, somewhat noisier, calibrated on the bench."""
+        return ImuOptions(rate_hz=500.0, gyro_noise_density=3e-4, accel_noise_density=4e-3,
+                          gyro_bias_walk=3e-5, accel_bias_walk=4e-3, gyro_turn_on_bias=1e-2,
+                          accel_turn_on_bias=0.08, scale_misalignment=5e-3)
+
+    @staticmethod
+    def ideal(rate_hz: float = 200.0) -> "ImuOptions":
+        """No noise, no bias, no scale error."""
+        return ImuOptions(rate_hz, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+
+@dataclass
+class ImuSample:
+    """One IMU reading. t [s] capture time; accel_b [m/s^2] specific force; gyro_b [rad/s]."""
+
+    t: float
+    accel_b: np.ndarray
+    gyro_b: np.ndarray
+
+
+class ImuModel:
+    """Turns true specific force and body rate into measurements. One generator per IMU."""
+
+    def __init__(self, options: ImuOptions, rng: np.random.Generator):
+        self.options = options
+        self.rng = rng
+        o = options
+        self.dt = 1.0 / o.rate_hz
+        self.A_a = np.eye(3) + rng.normal(0.0, o.scale_misalignment, (3, 3))
+        self.A_g = np.eye(3) + rng.normal(0.0, o.scale_misalignment, (3, 3))
+        self.b_a = rng.normal(0.0, o.accel_turn_on_bias, 3)
+        self.b_g = rng.normal(0.0, o.gyro_turn_on_bias, 3)
+        self._sig_a = o.accel_noise_density / math.sqrt(self.dt)
+        self._sig_g = o.gyro_noise_density / math.sqrt(self.dt)
+        self._walk_a = o.accel_bias_walk * math.sqrt(self.dt)
+        self._walk_g = o.gyro_bias_walk * math.sqrt(self.dt)
+
+    def measure(self, t: float, specific_force_b: np.ndarray, omega_b: np.ndarray) -> ImuSample:
+        """Advance the biases one sample and return the reading at time t [s]."""
+        n = self.rng.standard_normal(12)
+        self.b_a = self.b_a + self._walk_a * n[6:9]
+        self.b_g = self.b_g + self._walk_g * n[9:12]
+        accel = self.A_a @ specific_force_b + self.b_a + self._sig_a * n[0:3]
+        gyro = self.A_g @ omega_b + self.b_g + self._sig_g * n[3:6]
+        return ImuSample(t, accel, gyro)

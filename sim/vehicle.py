@@ -1,0 +1,120 @@
+"""The rigid body of eq. (1) in pybullet: a 750 g "+" frame quadrotor, NED at its interface.
+
+pybullet integrates the body; we apply the rotors' total thrust and moment (from eq. (2)) each 1 kHz step
+in the body frame, with pybullet's own damping off.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pybullet as pb
+
+from control.mixer import allocation_matrix
+from control.params import GRAVITY, QuadrotorParams
+from sim import frames
+from sim.motors import Motors
+
+
+@dataclass
+class RigidBodyState:
+    """True state. p_w [m], v_w [m/s], R_wb (3, 3), omega_b [rad/s], a_w [m/s^2] (mean over the last step)."""
+
+    t: float
+    p_w: np.ndarray
+    v_w: np.ndarray
+    R_wb: np.ndarray
+    omega_b: np.ndarray
+    a_w: np.ndarray
+
+    @property
+    def specific_force_b(self) -> np.ndarray:
+        """What an ideal accelerometer at the centre of mass reads: R_wb^T (a_w - g e3) [m/s^2]."""
+        return self.R_wb.T @ (self.a_w - np.array([0.0, 0.0, GRAVITY]))
+
+
+class Vehicle:
+    """pybullet body + motors. Create in a client that already has (or will have) the room."""
+
+    def __init__(self, client: int, params: QuadrotorParams, p0_w=(0.0, 0.0, -0.05), yaw0: float = 0.0,
+                 dt: float = 1e-3, motor_lag: bool = True):
+        self.client = client
+        self.params = params
+        self.dt = dt
+        half = [0.2, 0.2, 0.04]
+        col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=half, physicsClientId=client)
+        vis = pb.createVisualShape(pb.GEOM_BOX, halfExtents=half, rgbaColor=[0.2, 0.2, 0.2, 1],
+                                   physicsClientId=client)
+        q0 = pb.getQuaternionFromEuler([0.0, 0.0, -yaw0])  # yaw about NED z = -yaw about z-up
+        self.body = pb.createMultiBody(params.mass, col, vis, frames.vec_w_to_p(np.asarray(p0_w, float)).tolist(),
+                                       q0, physicsClientId=client)
+        Jx, Jy, Jz = params.inertia
+        pb.changeDynamics(self.body, -1, linearDamping=0.0, angularDamping=0.0,
+                          localInertiaDiagonal=[Jx, Jy, Jz], lateralFriction=0.8, restitution=0.0,
+                          physicsClientId=client)
+        self.A = allocation_matrix(params.arm_length, params.yaw_coefficient)
+        self.motors = Motors(params.motor_time_constant if motor_lag else 0.0, 0.0, params.motor_force_max, dt)
+        self._drag = np.array(params.linear_drag)
+        self.t = 0.0
+        self.state = self._read(np.zeros(3), np.zeros(3))
+
+    def _read(self, v_prev_w: np.ndarray, a_fallback: np.ndarray) -> RigidBodyState:
+        c = self.client
+        pos, q = pb.getBasePositionAndOrientation(self.body, physicsClientId=c)
+        lin, ang = pb.getBaseVelocity(self.body, physicsClientId=c)
+        R_p = np.array(pb.getMatrixFromQuaternion(q)).reshape(3, 3)
+        R_wb = frames.rot_p_to_w(R_p)
+        v_w = frames.vec_p_to_w(lin)
+        omega_b = R_wb.T @ frames.vec_p_to_w(ang)
+        return RigidBodyState(self.t, frames.vec_p_to_w(pos), v_w, R_wb, omega_b, a_fallback)
+
+    def command_motors(self, u: np.ndarray) -> None:
+        """Commanded motor forces (4,) [N]; limits and lag apply."""
+        self.motors.command(u)
+
+    def apply_forces(self) -> np.ndarray:
+        """Apply this step's rotor and drag forces to the body (before stepSimulation). Returns f (4,)."""
+        f = self.motors.step()
+        w = self.A @ f
+        c = self.client
+        # Thrust along -b3 (FRD) is +z in the FLU body; FLU moment = D M.
+        pb.applyExternalForce(self.body, -1, [0.0, 0.0, w[0]], [0.0, 0.0, 0.0], pb.LINK_FRAME, physicsClientId=c)
+        pb.applyExternalTorque(self.body, -1, [w[1], -w[2], -w[3]], pb.LINK_FRAME, physicsClientId=c)
+        if self._drag.any():
+            s = self.state
+            drag_w = s.R_wb @ (-self._drag * (s.R_wb.T @ s.v_w))
+            pb.applyExternalForce(self.body, -1, frames.vec_w_to_p(drag_w).tolist(),
+                                  frames.vec_w_to_p(s.p_w).tolist(), pb.WORLD_FRAME, physicsClientId=c)
+        return f
+
+    def after_step(self) -> RigidBodyState:
+        """Read the state after pybullet stepped dt; the acceleration is the velocity difference over the step."""
+        self.t += self.dt
+        v_prev = self.state.v_w
+        s = self._read(v_prev, np.zeros(3))
+        s.a_w = (s.v_w - v_prev) / self.dt
+        self.state = s
+        return s
+
+    def reset(self, p_w, R_wb, v_w=(0, 0, 0), omega_b=(0, 0, 0)) -> None:
+        """Teleport the body (tests, initial conditions)."""
+        from sim.frames import quat_wxyz_w_to_xyzw_p
+        from control.so3 import rot_to_quat
+        c = self.client
+        R_wb = np.asarray(R_wb, float)
+        pb.resetBasePositionAndOrientation(self.body, frames.vec_w_to_p(np.asarray(p_w, float)).tolist(),
+                                           quat_wxyz_w_to_xyzw_p(rot_to_quat(R_wb)), physicsClientId=c)
+        omega_w = R_wb @ np.asarray(omega_b, float)
+        pb.resetBaseVelocity(self.body, frames.vec_w_to_p(np.asarray(v_w, float)).tolist(),
+                             frames.vec_w_to_p(omega_w).tolist(), physicsClientId=c)
+        self.state = self._read(np.zeros(3), np.zeros(3))
+        self.state.v_w = np.asarray(v_w, float)
+
+
+def new_physics_client(dt: float = 1e-3) -> int:
+    """A headless pybullet client with NED-consistent gravity (-g along pybullet z) and a fixed step."""
+    c = pb.connect(pb.DIRECT)
+    pb.setGravity(0.0, 0.0, -GRAVITY, physicsClientId=c)
+    pb.setTimeStep(dt, physicsClientId=c)
+    pb.setPhysicsEngineParameter(numSolverIterations=10, physicsClientId=c)
+    return c
