@@ -48,7 +48,6 @@ class FlightResult:
     crash_reason: str
     sim_duration_s: float
     wall_s: float
-    camera_frames: list = field(default_factory=list)
     stats: dict = field(default_factory=dict)
 
 
@@ -59,14 +58,16 @@ class LockstepFlight:
     """Builds the world, the vehicle, the autopilot and the phone; runs a mission to the end.
 
     room_builder(client, seed) -> room or None (an object with ``contains(p_w, margin)``).
-    camera: an object with ``rate_hz`` and ``capture(frame_index, t, R_wb, p_wb)`` or None.
+    camera_factory(client, room, seed) -> a camera source (sim/camera_sources.py) or None.
+    on_frame(frame): called with each camera frame when it is delivered (after the camera latency).
     """
 
     def __init__(self, mission, seed: int, params: QuadrotorParams = QuadrotorParams(),
                  position_gains=None, autopilot_options: AutopilotOptions = AutopilotOptions(),
                  room_builder: Callable | None = None, camera_factory: Callable | None = None,
                  physics_hz: float = 1000.0, control_hz: float = 200.0, motor_lag: bool = True,
-                 p0_w=None, phone_imu: ImuOptions = ImuOptions(), vicon: ViconOptions = ViconOptions()):
+                 p0_w=None, phone_imu: ImuOptions = ImuOptions(), vicon: ViconOptions = ViconOptions(),
+                 on_frame: Callable | None = None):
         self.mission = mission
         self.params = params
         self.dt = 1.0 / physics_hz
@@ -89,6 +90,7 @@ class LockstepFlight:
         self.ap_every = int(round(physics_hz / autopilot_options.rate_hz))
         self.ctrl_every = int(round(physics_hz / control_hz))
         self.physics_hz = physics_hz
+        self.on_frame = on_frame
 
     def run(self, progress: Callable[[float, float], None] | None = None,
             duration: float | None = None) -> FlightResult:
@@ -99,7 +101,7 @@ class LockstepFlight:
         crashed, reason = False, ""
         cam = self.camera
         next_frame, frame_idx = 0.0, 0
-        frames = []
+        n_frames = 0
         wall0 = time.perf_counter()
         state = veh.state
         for k in range(n_steps):
@@ -117,10 +119,16 @@ class LockstepFlight:
                            vicon_p=vs.p_wb, vicon_q=vs.q_wb_wxyz)
                 if progress is not None and k % (self.ctrl_every * 200) == 0:
                     progress(t, T)
-            if cam is not None and t >= next_frame - 1e-9:
-                frames.append(cam.capture(frame_idx, t, state.R_wb, state.p_w))
-                frame_idx += 1
-                next_frame = frame_idx / cam.rate_hz
+            if cam is not None:
+                if t >= next_frame - 1e-9:
+                    cam.capture(frame_idx, t, state.R_wb, state.p_w)
+                    frame_idx += 1
+                    next_frame = frame_idx / cam.rate_hz
+                if k % self.ctrl_every == 0:
+                    for frame in cam.deliver(t):
+                        n_frames += 1
+                        if self.on_frame is not None:
+                            self.on_frame(frame)
             if k % self.ap_every == 0:
                 veh.command_motors(ap.step(t, state.specific_force_b, state.omega_b))
             veh.apply_forces()
@@ -135,19 +143,25 @@ class LockstepFlight:
         completed = (not crashed) and n_steps * self.dt >= self.mission.duration - 1e-6
         if cam is not None and hasattr(cam, "close"):
             cam.close()
-        return FlightResult(arrays, PHASES, completed, crashed, reason, state.t, wall, frames,
+        return FlightResult(arrays, PHASES, completed, crashed, reason, state.t, wall,
                             {"mavlink_bad_packets": ap.endpoint.bad_packets,
-                             "mavlink_received": ap.endpoint.received})
+                             "mavlink_received": ap.endpoint.received, "camera_frames": n_frames})
 
     def _crash_check(self, s) -> tuple[bool, str]:
         if not np.all(np.isfinite(s.p_w)):
             return True, "non-finite state"
-        if self.room is not None and not self.room.contains(s.p_w, 0.05):
+        if self.room is not None and not self.room.contains(s.p_w, 0.0):
             return True, f"left the room at p_w = {np.round(s.p_w, 2).tolist()}"
-        if s.R_wb[2, 2] < 0.0 and -s.p_w[2] < 0.3:
-            return True, "upside down near the floor"
         if s.p_w[2] > 0.5:
             return True, "fell through the floor"
+        for c in pb.getContactPoints(bodyA=self.vehicle.body, physicsClientId=self.client):
+            normal_on_b = c[7]  # contact normal on body B, pybullet world (z up)
+            if abs(normal_on_b[2]) < 0.7:
+                return True, f"hit a wall or obstacle at p_w = {np.round(s.p_w, 2).tolist()}"
+            if s.v_w[2] > 1.5:
+                return True, f"hit the floor at {s.v_w[2]:.1f} m/s"
+            if s.R_wb[2, 2] < 0.5:
+                return True, "tipped over on the floor"
         return False, ""
 
     def close(self) -> None:

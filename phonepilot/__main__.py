@@ -1,0 +1,5 @@
+import sys
+
+from phonepilot.cli import main
+
+sys.exit(main())

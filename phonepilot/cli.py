@@ -1,0 +1,92 @@
+"""The ``phonepilot`` command line: fly, report, design."""
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+from phonepilot.config import CAMERAS, ESTIMATORS, EXPERIMENTS, ConfigError, FlightConfig
+
+
+def _speed(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"speed must be a number in (0, 3] m/s, got {text!r}") from None
+    return v
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="phonepilot", description=__doc__)
+    sub = p.add_subparsers(dest="command", required=True)
+
+    f = sub.add_parser("fly", help="fly one experiment in simulation and write a run folder")
+    f.add_argument("--experiment", choices=EXPERIMENTS, help="step, figure8 (default) or ces")
+    f.add_argument("--speed", type=_speed, help="peak speed of the trajectory [m/s], in (0, 3]; default 0.9")
+    f.add_argument("--estimator", choices=ESTIMATORS, help="state source for the controller (default truth)")
+    f.add_argument("--camera", choices=CAMERAS, help="render (default) or landmarks (fast)")
+    f.add_argument("--seed", type=int, help="run seed (default 0)")
+    f.add_argument("--no-motor-lag", action="store_true", help="ideal motors (no 30 ms lag)")
+    f.add_argument("--config", type=Path, help="take every option from this JSON file (a run's config.json)")
+    f.add_argument("--out", type=Path, help="run folder to create (default runs/<experiment>-...)")
+    f.add_argument("--rerun", type=Path, metavar="FILE.rrd", help="also write a rerun recording")
+    f.add_argument("--quiet", action="store_true", help="no progress or summary")
+
+    r = sub.add_parser("report", help="rebuild report.html from a run folder")
+    r.add_argument("run_dir", type=Path)
+
+    d = sub.add_parser("design", help="design the controller gains with CasADi and print the spec they meet")
+    d.add_argument("--write", action="store_true", help="write the result to control/default_gains.json")
+    return p
+
+
+def config_from_args(a: argparse.Namespace) -> FlightConfig:
+    base = FlightConfig.from_file(a.config) if a.config else FlightConfig()
+    over = {k: v for k, v in (("experiment", a.experiment), ("speed", a.speed), ("estimator", a.estimator),
+                              ("camera", a.camera), ("seed", a.seed)) if v is not None}
+    if a.no_motor_lag:
+        over["motor_lag"] = False
+    return replace(base, **over).validate()
+
+
+def _default_out(c: FlightConfig) -> Path:
+    from phonepilot.run_folder import default_out
+    speed = "" if c.experiment == "step" else f"-{c.speed:g}ms"
+    return default_out(Path("runs"), f"{c.experiment}{speed}-{c.estimator}-{c.camera}-seed{c.seed}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        if args.command == "fly":
+            from phonepilot.fly import fly
+            config = config_from_args(args)
+            out = args.out if args.out is not None else _default_out(config)
+            metrics = fly(config, out, args.rerun, quiet=args.quiet)
+            return 0 if metrics["completed"] else 3
+        if args.command == "report":
+            from evaluation.report import write_report
+            print(write_report(args.run_dir))
+            return 0
+        if args.command == "design":
+            from control.design import design_gains, print_design, write_default_gains
+            result = design_gains()
+            print(print_design(result))
+            if args.write:
+                print(f"wrote {write_default_gains(result)}")
+            return 0
+    except ConfigError as e:
+        print(f"phonepilot: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("phonepilot: interrupted; no run folder written", file=sys.stderr)
+        return 130
+    except (OSError, ValueError) as e:
+        print(f"phonepilot: error: {e}", file=sys.stderr)
+        return 2
+    return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,152 @@
+"""``phonepilot fly``: one configured flight -> a complete run folder (or none at all)."""
+from __future__ import annotations
+
+import json
+import math
+import platform
+import sys
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from control.params import QuadrotorParams
+from evaluation.atomic import atomic_write_text
+from evaluation.flight_metrics import step_metrics, tracking_metrics
+from evaluation.report import format_summary_table, write_report
+from evaluation.trajectory import PoseTrajectory, write_tum
+from phonepilot.config import FlightConfig
+from phonepilot.experiments import build_mission
+from phonepilot.run_folder import staged_folder
+from phonepilot.runner import PHASES, LockstepFlight
+from phonepilot.seeds import sensor_rng
+from sim.camera import CameraModel
+from sim.camera_sources import LandmarkSource, RenderedSource
+from sim.world import build_room
+
+SCHEMA_VERSION = 1
+RERUN_IMAGE_EVERY = 6  # keep every 6th camera frame (5 Hz) for the recording
+
+
+def _camera_factory(config: FlightConfig, model: CameraModel):
+    room_name = config.room
+
+    def make(client, room, seed):
+        if config.camera == "landmarks":
+            return LandmarkSource(room, model, int(sensor_rng(seed, "camera").integers(2**31)))
+        return RenderedSource(room_name, seed, model, int(sensor_rng(seed, "camera").integers(2**31)))
+    return make
+
+
+def run_flight(config: FlightConfig, progress: Callable[[float, float], None] | None = None):
+    """Fly the configured mission in lockstep. Returns (mission, result, images kept for the recording)."""
+    config.validate()
+    mission = build_mission(config)
+    model = CameraModel()
+    params = QuadrotorParams(linear_drag=tuple(config.linear_drag))
+    images: list[tuple[float, np.ndarray]] = []
+
+    def on_frame(frame):
+        gray = getattr(frame, "gray", None)
+        if gray is not None and frame.frame_index % RERUN_IMAGE_EVERY == 0:
+            images.append((frame.t_capture, np.repeat(gray[:, :, None], 3, axis=2)))
+
+    flight = LockstepFlight(
+        mission, config.seed, params=params,
+        room_builder=lambda c, seed: build_room(c, config.room, seed),
+        camera_factory=_camera_factory(config, model), physics_hz=config.physics_hz,
+        control_hz=config.control_hz, motor_lag=config.motor_lag, on_frame=on_frame)
+    try:
+        result = flight.run(progress)
+        room = flight.room
+    finally:
+        flight.close()
+    return mission, result, images, room, model
+
+
+def compute_metrics(config: FlightConfig, mission, result) -> dict:
+    L = result.log
+    phase_track = PHASES.index("track")
+    mask = L["phase"] == phase_track
+    if config.experiment == "step":
+        mask = L["t"] >= mission.metadata["track_start_s"]
+    m = {"schema_version": SCHEMA_VERSION, "experiment": config.experiment,
+         "speed": config.speed if config.experiment != "step" else None,
+         "estimator": config.estimator, "camera": config.camera, "seed": config.seed,
+         "completed": bool(result.completed), "crashed": bool(result.crashed),
+         "status": "complete" if result.completed else (
+             f"crashed: {result.crash_reason}" if result.crashed else "incomplete"),
+         "sim_duration_s": float(result.sim_duration_s), "wall_s": float(result.wall_s),
+         "realtime_factor": float(result.sim_duration_s / result.wall_s) if result.wall_s > 0 else None,
+         "link": result.stats}
+    if mask.any():
+        m["tracking"] = tracking_metrics(L["t"], L["p_w"], L["v_w"], L["q_wxyz"], L["p_d"], L["v_d"], mask)
+    if config.experiment == "step" and result.completed:
+        md = mission.metadata
+        m["step"] = step_metrics(L["t"], L["p_w"], md["step_times_s"], md["step_axes"], md["step_sizes_m"],
+                                 p_d=L["p_d"])
+    return m
+
+
+def write_run_folder(out: Path, config: FlightConfig, mission, result, images, room, model,
+                     rerun_path: Path | None) -> dict:
+    """Build the run folder under a temporary name and rename it when complete."""
+    metrics = compute_metrics(config, mission, result)
+    L = result.log
+    with staged_folder(out) as tmp:
+        cfg = config.to_dict()
+        cfg.update({"schema_version": SCHEMA_VERSION, "vehicle": QuadrotorParams(
+            linear_drag=tuple(config.linear_drag)).to_dict(), "mission": mission.metadata,
+            "python": platform.python_version(), "command": " ".join(sys.argv)})
+        atomic_write_text(tmp / "config.json", json.dumps(cfg, indent=2, default=_json_default) + "\n")
+        gt = PoseTrajectory(L["t"], L["vicon_p"], L["vicon_q"])
+        truth = PoseTrajectory(L["t"], L["p_w"], L["q_wxyz"], L["v_w"])
+        sp = PoseTrajectory(L["t"], L["p_d"], L["q_d"], L["v_d"])
+        write_tum(tmp / "groundtruth.tum", gt, header="Vicon ground truth, NED world, 200 Hz")
+        write_tum(tmp / "truth.tum", truth, header="simulator true pose, NED world, 200 Hz")
+        write_tum(tmp / "setpoint.tum", sp, header="desired position, commanded attitude, NED world")
+        np.savez_compressed(tmp / "flight.npz", phase_names=np.array(PHASES), **L)
+        atomic_write_text(tmp / "metrics.json", json.dumps(metrics, indent=2, default=_json_default) + "\n")
+        write_report(tmp)
+        if rerun_path is not None:
+            from evaluation.rerun_log import RerunCamera, write_rerun
+            cam = RerunCamera(model.width, model.height, model.fx, model.fy, model.cx, model.cy, model.T_bc,
+                              tuple(images))
+            flight = {"t": L["t"], "p_w": L["p_w"], "q_wxyz": L["q_wxyz"], "p_d": L["p_d"]}
+            write_rerun(rerun_path, flight, room.boxes if room is not None else (), cam)
+    return metrics
+
+
+def _json_default(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def print_progress(t: float, T: float) -> None:
+    if sys.stderr.isatty():
+        sys.stderr.write(f"\r  flying: {t:5.1f} / {T:5.1f} s sim")
+        sys.stderr.flush()
+    elif int(t) % 10 == 0:
+        sys.stderr.write(f"  flying: {t:5.1f} / {T:5.1f} s sim\n")
+
+
+def fly(config: FlightConfig, out: Path, rerun_path: Path | None = None, quiet: bool = False) -> dict:
+    from phonepilot.run_folder import check_writable_parent
+    check_writable_parent(out)
+    if rerun_path is not None:
+        check_writable_parent(rerun_path)
+    t0 = time.perf_counter()
+    mission, result, images, room, model = run_flight(config, None if quiet else print_progress)
+    if not quiet and sys.stderr.isatty():
+        sys.stderr.write("\n")
+    metrics = write_run_folder(out, config, mission, result, images, room, model, rerun_path)
+    if not quiet:
+        print(format_summary_table(metrics))
+        print(f"run folder: {out}  ({time.perf_counter() - t0:.1f} s)")
+    return metrics
