@@ -1,0 +1,141 @@
+"""Fast camera mode: project the room's landmark map instead of rendering, with a front end's track ids.
+
+A landmark is observed when it is in front of the camera, inside the image, seen at less than a grazing angle and
+not occluded by room geometry (a pybullet ray from the camera centre must hit within ``surface_tolerance`` of it).
+Track ids behave like a real KLT front end: an id lives while its landmark stays visible in consecutive frames;
+a landmark that leaves the view and comes back gets a new id (no free loop closure).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pybullet as p
+
+from sim.camera import CameraModel
+from sim.frames import D
+from sim.world import RAY_GROUP, RoomInfo
+
+
+class LandmarkCameraError(ValueError):
+    """Bad landmark-camera options or inputs."""
+
+
+@dataclass(frozen=True, eq=False)
+class CameraObservation:
+    """Feature observations of one frame (sim side; the estimator has its own types).
+
+    t_capture [s]; track_ids (N,) int64; uv (N, 2) float64 distorted pixels; landmark_index (N,) int64 into
+    RoomInfo.landmarks_w (ground-truth association, for debugging only).
+    """
+
+    t_capture: float
+    track_ids: np.ndarray
+    uv: np.ndarray
+    landmark_index: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.track_ids.shape[0])
+
+
+@dataclass(frozen=True)
+class LandmarkCameraOptions:
+    """Options of the landmark camera (defaults in brackets)."""
+
+    noise_sigma_px: float = 0.5
+    """Gaussian pixel noise per coordinate [px] [0.5]."""
+    border_px: float = 2.0
+    """Features closer than this to the image edge are not detected [px] [2.0]."""
+    min_depth: float = 0.1
+    """Minimum depth along the optical axis [m] [0.1]."""
+    max_depth: float = 15.0
+    """Maximum depth [m] [15.0]."""
+    max_incidence_deg: float = 80.0
+    """Maximum angle between the surface normal and the direction to the camera [deg] [80]."""
+    surface_tolerance: float = 0.03
+    """A ray that hits within this distance of the landmark counts as seeing it [m] [0.03]."""
+    max_features: int | None = None
+    """Cap on features per frame; existing tracks are kept first, new ones are drawn at random [None: no cap]."""
+
+
+class LandmarkCamera:
+    """Projects ``room.landmarks_w`` through ``model`` (with distortion) into per-frame observations."""
+
+    def __init__(self, room: RoomInfo, model: CameraModel, options: LandmarkCameraOptions = LandmarkCameraOptions(),
+                 seed: int | None = 0, client_id: int | None = None) -> None:
+        if options.noise_sigma_px < 0 or options.surface_tolerance <= 0 or options.min_depth <= 0:
+            raise LandmarkCameraError(f"bad options {options}")
+        if options.max_features is not None and options.max_features < 1:
+            raise LandmarkCameraError(f"max_features must be >= 1 or None, got {options.max_features}")
+        self.room = room
+        self.model = model
+        self.options = options
+        self.client_id = room.client_id if client_id is None else int(client_id)
+        self.rng = np.random.default_rng(seed)
+        self._landmarks_p = room.landmarks_w @ D  # pybullet coordinates (D symmetric)
+        self._active: dict[int, int] = {}  # landmark index -> track id, for the previous frame
+        self._next_id = 0
+
+    def reset_tracks(self) -> None:
+        """Forget all tracks (the next frame starts fresh ids)."""
+        self._active = {}
+
+    def visible(self, R_wc: np.ndarray, p_wc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Noise-free visibility: (landmark indices (K,), distorted pixels (K, 2)) seen from (R_wc, p_wc)."""
+        o, m = self.options, self.model
+        R_wc, p_wc = np.asarray(R_wc, float), np.asarray(p_wc, float)
+        lm = self.room.landmarks_w
+        uv, z = m.project_world(lm, R_wc, p_wc)
+        to_cam = p_wc - lm
+        dist = np.linalg.norm(to_cam, axis=1)
+        cos_inc = np.einsum("ij,ij->i", to_cam, self.room.landmark_normals_w) / np.maximum(dist, 1e-9)
+        ok = (z > o.min_depth) & (z < o.max_depth) & (cos_inc > np.cos(np.radians(o.max_incidence_deg)))
+        ok[ok] &= m.in_image(uv[ok], o.border_px)
+        idx = np.flatnonzero(ok)
+        if idx.size == 0:
+            return idx.astype(np.int64), np.zeros((0, 2))
+        # occlusion: ray from the camera centre to a little beyond the landmark
+        eye_p = D @ p_wc
+        targets = self._landmarks_p[idx]
+        d = targets - eye_p
+        length = np.linalg.norm(d, axis=1)
+        ext = (length + 2.0 * o.surface_tolerance) / length
+        ends = eye_p + d * ext[:, None]
+        hits = p.rayTestBatch(eye_p[None, :].repeat(idx.size, 0).tolist(), ends.tolist(),
+                              collisionFilterMask=RAY_GROUP, physicsClientId=self.client_id)
+        frac = np.array([h[2] if h[0] >= 0 else 2.0 for h in hits])
+        hit_dist = frac * length * ext
+        seen = np.abs(hit_dist - length) < o.surface_tolerance
+        return idx[seen], uv[idx[seen]]
+
+    def observe(self, t_capture: float, R_wc: np.ndarray, p_wc: np.ndarray) -> CameraObservation:
+        """One frame captured at t_capture [s] from the camera pose (R_wc (3, 3), p_wc (3,)) in NED."""
+        o, m = self.options, self.model
+        idx, uv = self.visible(R_wc, p_wc)
+        if o.noise_sigma_px > 0:
+            uv = uv + self.rng.normal(0.0, o.noise_sigma_px, uv.shape)
+            inside = m.in_image(uv)
+            idx, uv = idx[inside], uv[inside]
+        old = np.array([i in self._active for i in idx.tolist()], dtype=bool)
+        if o.max_features is not None and idx.size > o.max_features:
+            keep_old = np.flatnonzero(old)
+            keep_old = keep_old[np.argsort([self._active[int(i)] for i in idx[keep_old]], kind="stable")]
+            keep_old = keep_old[:o.max_features]
+            new = np.flatnonzero(~old)
+            n_new = o.max_features - keep_old.size
+            new = self.rng.permutation(new)[:n_new] if n_new > 0 else new[:0]
+            sel = np.sort(np.concatenate([keep_old, new]))
+            idx, uv, old = idx[sel], uv[sel], old[sel]
+        active: dict[int, int] = {}
+        ids = np.empty(idx.size, dtype=np.int64)
+        for k, (i, was) in enumerate(zip(idx.tolist(), old.tolist())):
+            if was:
+                ids[k] = self._active[i]
+            else:
+                ids[k] = self._next_id
+                self._next_id += 1
+            active[i] = int(ids[k])
+        self._active = active
+        order = np.argsort(ids, kind="stable")
+        return CameraObservation(float(t_capture), ids[order], np.ascontiguousarray(uv[order], dtype=np.float64),
+                                 idx[order].astype(np.int64))
