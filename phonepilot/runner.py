@@ -133,7 +133,9 @@ class LockstepFlight:
                 veh.command_motors(ap.step(t, state.specific_force_b, state.omega_b))
             veh.apply_forces()
             pb.stepSimulation(physicsClientId=self.client)
-            state = veh.after_step()
+            k1 = k + 1  # the next step's index: read the state only if someone samples it then
+            state = veh.after_step(k1 % self.ap_every == 0 or k1 % self.ctrl_every == 0 or k1 % 10 == 0
+                                   or (cam is not None and k1 * self.dt >= next_frame - 1e-9))
             if k % 10 == 0:
                 crashed, reason = self._crash_check(state)
                 if crashed:

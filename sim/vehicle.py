@@ -87,12 +87,16 @@ class Vehicle:
                                   frames.vec_w_to_p(s.p_w).tolist(), pb.WORLD_FRAME, physicsClientId=c)
         return f
 
-    def after_step(self) -> RigidBodyState:
-        """Read the state after pybullet stepped dt; the acceleration is the velocity difference over the step."""
+    def after_step(self, read: bool = True) -> RigidBodyState:
+        """Advance the clock by dt after pybullet stepped. With ``read`` the state is read back and the
+        acceleration is the mean over the time since the last read (what an IMU sample integrates);
+        without it the last state is returned unchanged (saves the calls on steps nobody samples)."""
         self.t += self.dt
-        v_prev = self.state.v_w
-        s = self._read(v_prev, np.zeros(3))
-        s.a_w = (s.v_w - v_prev) / self.dt
+        if not read:
+            return self.state
+        prev = self.state
+        s = self._read(prev.v_w, prev.a_w)
+        s.a_w = (s.v_w - prev.v_w) / (self.t - prev.t)
         self.state = s
         return s
 

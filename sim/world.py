@@ -210,8 +210,8 @@ def _ces_stage() -> _Spec:
     # few landmarks: the backdrop's lines have few good corners and the floor is plain
     looks = [("plain", 2.0, 30), ("stripes", 1.0, 70), ("plain", 2.0, 30), ("plain", 2.0, 30),
              ("plain", 2.0, 10), ("plain", 1.5, 90)]
-    return _Spec(lo, hi, _room_elements(lo, hi, looks), [], np.array([-1.5, -1.0, -2.0]),
-                 np.array([1.5, 1.0, 0.0]))
+    return _Spec(lo, hi, _room_elements(lo, hi, looks), [], np.array([-1.0, -1.5, -2.0]),
+                 np.array([1.0, 1.5, 0.0]))
 
 
 _BUILDERS = {"grasp_lab": _grasp_lab, "ces_stage": _ces_stage}
