@@ -61,5 +61,6 @@ class Mixer:
                 yi = sign * y
                 k = min(k, (hi - f[i]) / yi if yi > 0 else (lo - f[i]) / yi)
         k = max(k, 0.0)
-        out = np.array([f[0] - k * y, f[1] + k * y, f[2] - k * y, f[3] + k * y])
-        return np.clip(out, lo, hi)
+        ky = k * y
+        return np.array([min(max(f[0] - ky, lo), hi), min(max(f[1] + ky, lo), hi),
+                         min(max(f[2] - ky, lo), hi), min(max(f[3] + ky, lo), hi)])

@@ -139,14 +139,17 @@ class AttitudeController:
 
     def __init__(self, params: QuadrotorParams, gains: AttitudeGains = AttitudeGains()):
         self.J = params.J
+        self._J_diag = np.array(params.inertia)
         self.k_R = np.array(gains.k_R)
         self.k_W = np.array(gains.k_Omega)
 
     def moment(self, R_wb, omega_b, R_c, omega_c, omega_dot_c) -> np.ndarray:
         """Body moment M (3,) [N m]."""
         RtRc = R_wb.T @ R_c
-        e_R = 0.5 * vee(R_c.T @ R_wb - R_wb.T @ R_c)
-        e_W = omega_b - RtRc @ omega_c
-        J = self.J
-        return (-self.k_R * e_R - self.k_W * e_W + cross(omega_b, J @ omega_b)
-                - J @ (hat(omega_b) @ RtRc @ omega_c - RtRc @ omega_dot_c))
+        E = RtRc.T - RtRc  # R_c^T R - R^T R_c
+        e_R = 0.5 * np.array([E[2, 1], E[0, 2], E[1, 0]])
+        w_c = RtRc @ omega_c
+        e_W = omega_b - w_c
+        Jd = self._J_diag  # J is diagonal (principal axes)
+        return (-self.k_R * e_R - self.k_W * e_W + cross(omega_b, Jd * omega_b)
+                - Jd * (cross(omega_b, w_c) - RtRc @ omega_dot_c))

@@ -51,7 +51,7 @@ class FlightConfig:
             raise ConfigError(f"unknown camera {self.camera!r}; choose one of {', '.join(CAMERAS)}")
         if not isinstance(self.speed, (int, float)) or not math.isfinite(self.speed) or not (
                 0.0 < self.speed <= MAX_SPEED):
-            raise ConfigError(f"speed must be in (0, {MAX_SPEED}] m/s, got {self.speed!r}")
+            raise ConfigError(f"speed must be in (0, {MAX_SPEED:g}] m/s, got {self.speed!r}")
         if not isinstance(self.seed, int) or self.seed < 0:
             raise ConfigError(f"seed must be a non-negative integer, got {self.seed!r}")
         if len(self.linear_drag) != 3 or any((not math.isfinite(c)) or c < 0 for c in self.linear_drag):

@@ -10,7 +10,6 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
-import pybullet as pb
 
 from bridge.pipe import pipe_pair
 from control import so3
@@ -19,7 +18,7 @@ from phonepilot.phone import Phone, StateEstimate
 from phonepilot.seeds import sensor_rng
 from sim.autopilot import Autopilot, AutopilotOptions
 from sim.imu import ImuModel, ImuOptions
-from sim.vehicle import Vehicle, new_physics_client
+from sim.vehicle import Vehicle, close_physics_client, new_physics_client
 from sim.vicon import Vicon, ViconOptions
 
 
@@ -94,60 +93,66 @@ class LockstepFlight:
 
     def run(self, progress: Callable[[float, float], None] | None = None,
             duration: float | None = None) -> FlightResult:
+        """Fly the mission (or its first ``duration`` seconds). progress(t, T) is called every second."""
         T = self.mission.duration if duration is None else duration
         n_steps = int(math.ceil(T * self.physics_hz))
-        log = FlightLog()
-        veh, ap, phone = self.vehicle, self.autopilot, self.phone
-        crashed, reason = False, ""
-        cam = self.camera
-        next_frame, frame_idx = 0.0, 0
-        n_frames = 0
         wall0 = time.perf_counter()
+        try:
+            log, crashed, reason, n_frames = self._loop(n_steps, T, progress)
+        finally:
+            if self.camera is not None:
+                self.camera.close()
+        wall = time.perf_counter() - wall0
+        completed = (not crashed) and n_steps * self.dt >= self.mission.duration - 1e-6
+        ep = self.autopilot.endpoint
+        return FlightResult(log.as_arrays(), PHASES, completed, crashed, reason, self.vehicle.state.t, wall,
+                            {"mavlink_bad_packets": ep.bad_packets, "mavlink_received": ep.received,
+                             "camera_frames": n_frames})
+
+    def _loop(self, n_steps: int, T: float, progress) -> tuple[FlightLog, bool, str, int]:
+        log = FlightLog()
+        veh, ap, phone, cam = self.vehicle, self.autopilot, self.phone, self.camera
+        ctrl_every, ap_every = self.ctrl_every, self.ap_every
+        next_frame, frame_idx, n_frames = 0.0, 0, 0
         state = veh.state
         for k in range(n_steps):
             t = k * self.dt
-            if k % self.ctrl_every == 0:
+            if k % ctrl_every == 0:
                 est = StateEstimate(t, state.p_w, state.v_w, state.R_wb, state.a_w)
                 d, cmd, phase = phone.step(est)
-                vs = self.vicon.measure(t, state.p_w, state.R_wb)
-                log.append(t=t, p_w=state.p_w, v_w=state.v_w, q_wxyz=so3.rot_to_quat(state.R_wb),
-                           omega_b=state.omega_b, p_d=d.p_w, v_d=d.v_w, a_d=d.a_w, yaw_d=d.yaw,
-                           q_d=so3.rot_to_quat(cmd.R_c) if cmd is not None else so3.rot_to_quat(
-                               so3.from_euler_zyx(0.0, 0.0, d.yaw)),
-                           phase=PHASES.index(phase), thrust=cmd.thrust if cmd is not None else 0.0,
-                           tilt_deg=math.degrees(so3.tilt(state.R_wb)), motor_f=veh.motors.f.copy(),
-                           vicon_p=vs.p_wb, vicon_q=vs.q_wb_wxyz)
-                if progress is not None and k % (self.ctrl_every * 200) == 0:
+                self._log(log, t, state, d, cmd, phase)
+                if progress is not None and k % (ctrl_every * 200) == 0:
                     progress(t, T)
             if cam is not None:
                 if t >= next_frame - 1e-9:
                     cam.capture(frame_idx, t, state.R_wb, state.p_w)
                     frame_idx += 1
                     next_frame = frame_idx / cam.rate_hz
-                if k % self.ctrl_every == 0:
+                if k % ctrl_every == 0:
                     for frame in cam.deliver(t):
                         n_frames += 1
                         if self.on_frame is not None:
                             self.on_frame(frame)
-            if k % self.ap_every == 0:
+            if k % ap_every == 0:
                 veh.command_motors(ap.step(t, state.specific_force_b, state.omega_b))
-            veh.apply_forces()
-            pb.stepSimulation(physicsClientId=self.client)
-            k1 = k + 1  # the next step's index: read the state only if someone samples it then
-            state = veh.after_step(k1 % self.ap_every == 0 or k1 % self.ctrl_every == 0 or k1 % 10 == 0
-                                   or (cam is not None and k1 * self.dt >= next_frame - 1e-9))
+            k1 = k + 1  # read the state back only if someone samples it at the next step
+            state = veh.step(k1 % ap_every == 0 or k1 % ctrl_every == 0 or k1 % 10 == 0
+                             or (cam is not None and k1 * self.dt >= next_frame - 1e-9))
             if k % 10 == 0:
                 crashed, reason = self._crash_check(state)
                 if crashed:
-                    break
-        wall = time.perf_counter() - wall0
-        arrays = log.as_arrays()
-        completed = (not crashed) and n_steps * self.dt >= self.mission.duration - 1e-6
-        if cam is not None and hasattr(cam, "close"):
-            cam.close()
-        return FlightResult(arrays, PHASES, completed, crashed, reason, state.t, wall,
-                            {"mavlink_bad_packets": ap.endpoint.bad_packets,
-                             "mavlink_received": ap.endpoint.received, "camera_frames": n_frames})
+                    return log, True, reason, n_frames
+        return log, False, "", n_frames
+
+    def _log(self, log: FlightLog, t: float, state, d, cmd, phase: str) -> None:
+        vs = self.vicon.measure(t, state.p_w, state.R_wb)
+        R_d = cmd.R_c if cmd is not None else so3.from_euler_zyx(0.0, 0.0, d.yaw)
+        log.append(t=t, p_w=state.p_w, v_w=state.v_w, q_wxyz=so3.rot_to_quat(state.R_wb),
+                   omega_b=state.omega_b, p_d=d.p_w, v_d=d.v_w, a_d=d.a_w, yaw_d=d.yaw,
+                   q_d=so3.rot_to_quat(R_d), phase=PHASES.index(phase),
+                   thrust=cmd.thrust if cmd is not None else 0.0,
+                   tilt_deg=math.degrees(so3.tilt(state.R_wb)), motor_f=self.vehicle.motors.f.copy(),
+                   vicon_p=vs.p_wb, vicon_q=vs.q_wb_wxyz)
 
     def _crash_check(self, s) -> tuple[bool, str]:
         if not np.all(np.isfinite(s.p_w)):
@@ -156,9 +161,8 @@ class LockstepFlight:
             return True, f"left the room at p_w = {np.round(s.p_w, 2).tolist()}"
         if s.p_w[2] > 0.5:
             return True, "fell through the floor"
-        for c in pb.getContactPoints(bodyA=self.vehicle.body, physicsClientId=self.client):
-            normal_on_b = c[7]  # contact normal on body B, pybullet world (z up)
-            if abs(normal_on_b[2]) < 0.7:
+        for normal_w in self.vehicle.touching():
+            if abs(normal_w[2]) < 0.7:
                 return True, f"hit a wall or obstacle at p_w = {np.round(s.p_w, 2).tolist()}"
             if s.v_w[2] > 1.5:
                 return True, f"hit the floor at {s.v_w[2]:.1f} m/s"
@@ -167,7 +171,4 @@ class LockstepFlight:
         return False, ""
 
     def close(self) -> None:
-        try:
-            pb.disconnect(self.client)
-        except pb.error:
-            pass
+        close_physics_client(self.client)

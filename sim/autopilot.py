@@ -93,8 +93,8 @@ class Autopilot:
         R = self.R_est
         ext = self.external
         if ext is not None and self.t - ext.t <= o.external_timeout_s:
-            R_ext = self._R_ext
-            e = 0.5 * so3.vee(R.T @ R_ext - R_ext.T @ R)
+            E = R.T @ self._R_ext
+            e = 0.5 * np.array([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]])
             k = o.k_external
         else:
             n = np.linalg.norm(accel_b)
@@ -148,6 +148,6 @@ class Autopilot:
             u = f_des
         else:
             u = self._f_model + (f_des - self._f_model) * (self._beta_target / self._beta)
-        u = np.clip(u, 0.0, self.params.motor_force_max)
+        u = np.minimum(np.maximum(u, 0.0), self.params.motor_force_max)
         self._f_model = self._f_model + self._beta * (u - self._f_model)
         return u

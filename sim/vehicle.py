@@ -100,6 +100,17 @@ class Vehicle:
         self.state = s
         return s
 
+    def step(self, read: bool = True) -> RigidBodyState:
+        """One physics step of dt: motors, forces, pybullet, then (optionally) read the state back."""
+        self.apply_forces()
+        pb.stepSimulation(physicsClientId=self.client)
+        return self.after_step(read)
+
+    def touching(self) -> list[tuple[float, float, float]]:
+        """Contact normals (on the other body, NED world) of everything the vehicle touches now."""
+        return [tuple(frames.vec_p_to_w(c[7])) for c in
+                pb.getContactPoints(bodyA=self.body, physicsClientId=self.client)]
+
     def reset(self, p_w, R_wb, v_w=(0, 0, 0), omega_b=(0, 0, 0)) -> None:
         """Teleport the body (tests, initial conditions)."""
         from sim.frames import quat_wxyz_w_to_xyzw_p
@@ -113,6 +124,14 @@ class Vehicle:
                              frames.vec_w_to_p(omega_w).tolist(), physicsClientId=c)
         self.state = self._read(np.zeros(3), np.zeros(3))
         self.state.v_w = np.asarray(v_w, float)
+
+
+def close_physics_client(client: int) -> None:
+    """Disconnect a client (idempotent)."""
+    try:
+        pb.disconnect(client)
+    except pb.error:
+        pass
 
 
 def new_physics_client(dt: float = 1e-3) -> int:

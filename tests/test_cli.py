@@ -1,0 +1,120 @@
+"""The CLI's bad input: a clear message, a non-zero exit, and no half-written run folder."""
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from phonepilot import cli
+
+
+def run_cli(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "phonepilot", *args], capture_output=True, text=True,
+                          cwd=cwd, timeout=300)
+
+
+@pytest.mark.parametrize("args, words", [
+    (["--experiment", "loop"], "invalid choice"),
+    (["--speed", "0"], "speed must be in (0, 3]"),
+    (["--speed", "-1"], "speed must be in (0, 3]"),
+    (["--speed", "3.5"], "speed must be in (0, 3]"),
+    (["--speed", "nan"], "speed must be in (0, 3]"),
+    (["--speed", "fast"], "speed must be a number"),
+    (["--camera", "lidar"], "invalid choice"),
+])
+def test_bad_options_exit_nonzero_with_a_message_and_write_nothing(tmp_path, args, words):
+    out = tmp_path / "run"
+    r = run_cli("fly", *args, "--out", str(out))
+    assert r.returncode != 0
+    assert words in r.stderr
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_unwritable_out_folder(tmp_path):
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    os.chmod(locked, 0o500)
+    try:
+        if os.access(locked, os.W_OK):
+            pytest.skip("running as a user who can write anywhere (root): use a file in the path instead")
+    finally:
+        pass
+    r = run_cli("fly", "--camera", "landmarks", "--out", str(locked / "run"))
+    os.chmod(locked, 0o700)
+    assert r.returncode == 2 and "cannot write the output folder" in r.stderr
+    assert list(locked.iterdir()) == []
+
+
+def test_out_folder_under_a_file_is_refused(tmp_path):
+    f = tmp_path / "afile"
+    f.write_text("x")
+    r = run_cli("fly", "--camera", "landmarks", "--out", str(f / "run"))
+    assert r.returncode == 2 and "cannot write the output folder" in r.stderr
+
+
+def test_existing_out_folder_is_not_overwritten(tmp_path):
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "keep.txt").write_text("mine")
+    r = run_cli("fly", "--camera", "landmarks", "--out", str(out))
+    assert r.returncode == 2 and "already exists" in r.stderr
+    assert (out / "keep.txt").read_text() == "mine"
+
+
+def test_bad_config_file_is_named(tmp_path):
+    cfg = tmp_path / "c.json"
+    cfg.write_text(json.dumps({"experiment": "figure8", "sped": 1.0}))
+    r = run_cli("fly", "--config", str(cfg), "--out", str(tmp_path / "run"))
+    assert r.returncode == 2 and "unknown option(s) ['sped']" in r.stderr
+    cfg.write_text("{not json")
+    r = run_cli("fly", "--config", str(cfg), "--out", str(tmp_path / "run"))
+    assert r.returncode == 2 and "not valid JSON" in r.stderr
+    assert not (tmp_path / "run").exists()
+
+
+def test_failure_while_writing_leaves_no_run_folder(tmp_path, monkeypatch):
+    import phonepilot.fly as fly
+
+    def boom(run_dir):
+        raise OSError("disk full (simulated)")
+    monkeypatch.setattr(fly, "write_report", boom)
+    monkeypatch.setattr(fly, "run_flight", _tiny_flight)
+    out = tmp_path / "run"
+    code = cli.main(["fly", "--camera", "landmarks", "--out", str(out), "--quiet"])
+    assert code == 2
+    assert list(tmp_path.iterdir()) == []
+
+
+def _tiny_flight(config, progress=None):
+    from phonepilot.experiments import build_mission
+    from phonepilot.runner import LockstepFlight
+    from sim.world import build_room
+    mission = build_mission(config)
+    f = LockstepFlight(mission, 0, room_builder=lambda c, s: build_room(c, "grasp_lab", s))
+    try:
+        return mission, f.run(duration=1.0), [], f.room, __import__("sim.camera").camera.CameraModel()
+    finally:
+        f.close()
+
+
+def test_fly_then_report_end_to_end(tmp_path):
+    """A whole figure-8 at 2.3 m/s through the CLI; the run folder is complete and report rebuilds it."""
+    out = tmp_path / "run"
+    r = run_cli("fly", "--speed", "2.3", "--camera", "landmarks", "--seed", "7", "--out", str(out),
+                "--rerun", str(tmp_path / "flight.rrd"))
+    assert r.returncode == 0, r.stderr
+    for name in ("config.json", "metrics.json", "groundtruth.tum", "setpoint.tum", "flight.npz", "report.html"):
+        assert (out / name).is_file(), name
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["status"] == "complete" and m["seed"] == 7 and m["speed"] == 2.3
+    assert "pos RMSE" in r.stdout
+    assert (tmp_path / "flight.rrd").stat().st_size > 1000
+    (out / "report.html").unlink()
+    r2 = run_cli("report", str(out))
+    assert r2.returncode == 0 and (out / "report.html").stat().st_size > 10000
+    # the written configuration reproduces the run
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["seed"] == 7 and cfg["camera"] == "landmarks"
+    assert not [p for p in tmp_path.iterdir() if ".partial-" in p.name]

@@ -1,0 +1,78 @@
+"""Closed-loop flights on true state: determinism, sensor independence, and the acceptance numbers."""
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from phonepilot.config import FlightConfig
+from phonepilot.experiments import build_mission
+from phonepilot.fly import compute_metrics, run_flight
+from phonepilot.runner import LockstepFlight
+from sim.camera import CameraModel
+from sim.camera_sources import LandmarkSource
+from sim.vicon import ViconOptions
+from sim.world import build_room
+
+
+def short_flight(seed=0, vicon=ViconOptions(), duration=9.0):
+    mission = build_mission(FlightConfig(experiment="figure8", speed=2.3))
+    f = LockstepFlight(mission, seed, room_builder=lambda c, s: build_room(c, "grasp_lab", s),
+                       camera_factory=lambda c, room, s: LandmarkSource(room, CameraModel(), s), vicon=vicon)
+    try:
+        return f.run(duration=duration)
+    finally:
+        f.close()
+
+
+def test_a_flight_is_deterministic_given_its_seed():
+    a, b = short_flight(seed=3), short_flight(seed=3)
+    for k in ("p_w", "v_w", "q_wxyz", "vicon_p", "motor_f"):
+        assert np.array_equal(a.log[k], b.log[k]), k
+    c = short_flight(seed=4)
+    assert not np.array_equal(a.log["vicon_p"], c.log["vicon_p"])  # the seed matters
+
+
+def test_each_sensor_has_its_own_generator():
+    """Vicon noise is not in the loop: changing it must leave the flight (driven by the IMUs) untouched."""
+    a = short_flight(seed=5)
+    b = short_flight(seed=5, vicon=ViconOptions(position_noise=5e-3))
+    assert np.array_equal(a.log["p_w"], b.log["p_w"])
+    assert not np.array_equal(a.log["vicon_p"], b.log["vicon_p"])
+
+
+def fly_metrics(**kw):
+    config = FlightConfig(camera="landmarks", **kw)
+    mission, result, _, _, _ = run_flight(config)
+    return compute_metrics(config, mission, result)
+
+
+def test_figure8_at_2p3_mps_tracks_within_3_cm_with_tilt_near_30_degrees():
+    m = fly_metrics(experiment="figure8", speed=2.3)
+    assert m["completed"] and not m["crashed"], m["status"]
+    assert m["tracking"]["position_rmse_m"]["norm"] <= 0.03
+    assert 25.0 <= m["tracking"]["tilt_max_deg"] <= 35.0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("speed", [0.5, 0.9, 1.8])
+def test_figure8_tracks_within_2_cm(speed):
+    m = fly_metrics(experiment="figure8", speed=speed)
+    assert m["completed"], m["status"]
+    assert m["tracking"]["position_rmse_m"]["norm"] <= 0.02
+
+
+@pytest.mark.slow
+def test_step_response_reaches_within_10_cm_in_1p2_s_with_little_overshoot():
+    m = fly_metrics(experiment="step")
+    assert m["completed"], m["status"]
+    for axis in "xyz":
+        assert m["step"]["rise_time_s"][axis] is not None and m["step"]["rise_time_s"][axis] <= 1.2, m["step"]
+        assert m["step"]["overshoot"][axis] <= 0.10, m["step"]
+
+
+@pytest.mark.slow
+def test_ces_mission_completes():
+    m = fly_metrics(experiment="ces", speed=1.0)
+    assert m["completed"], m["status"]
+    assert m["tracking"]["position_rmse_m"]["norm"] <= 0.02
