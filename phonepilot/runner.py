@@ -28,7 +28,7 @@ class FlightLog:
 
     rows: dict = field(default_factory=lambda: {k: [] for k in (
         "t", "p_w", "v_w", "q_wxyz", "omega_b", "p_d", "v_d", "a_d", "yaw_d", "q_d", "phase", "thrust",
-        "tilt_deg", "motor_f", "vicon_p", "vicon_q")})
+        "tilt_deg", "motor_f", "vicon_p", "vicon_q", "imu_accel_b", "imu_gyro_b")})
 
     def append(self, **kw) -> None:
         for k, v in kw.items():
@@ -146,13 +146,14 @@ class LockstepFlight:
 
     def _log(self, log: FlightLog, t: float, state, d, cmd, phase: str) -> None:
         vs = self.vicon.measure(t, state.p_w, state.R_wb)
+        imu = self.phone_imu.measure(t, state.specific_force_b, state.omega_b)
         R_d = cmd.R_c if cmd is not None else so3.from_euler_zyx(0.0, 0.0, d.yaw)
         log.append(t=t, p_w=state.p_w, v_w=state.v_w, q_wxyz=so3.rot_to_quat(state.R_wb),
                    omega_b=state.omega_b, p_d=d.p_w, v_d=d.v_w, a_d=d.a_w, yaw_d=d.yaw,
                    q_d=so3.rot_to_quat(R_d), phase=PHASES.index(phase),
                    thrust=cmd.thrust if cmd is not None else 0.0,
                    tilt_deg=math.degrees(so3.tilt(state.R_wb)), motor_f=self.vehicle.motors.f.copy(),
-                   vicon_p=vs.p_wb, vicon_q=vs.q_wb_wxyz)
+                   vicon_p=vs.p_wb, vicon_q=vs.q_wb_wxyz, imu_accel_b=imu.accel_b, imu_gyro_b=imu.gyro_b)
 
     def _crash_check(self, s) -> tuple[bool, str]:
         if not np.all(np.isfinite(s.p_w)):
