@@ -11,19 +11,22 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from control.design import load_default_gains
 from control.flat import FlatOutput
 from control.params import GRAVITY, QuadrotorParams
 from control.so3 import cross, hat, vee
 
 E3 = np.array([0.0, 0.0, 1.0])
+_DESIGN = load_default_gains()  # control/default_gains.json, written by control.design.design_gains()
 
 
 @dataclass(frozen=True)
 class PositionGains:
-    """Position-loop gains of eq. (3); k_x [N/m], k_v [N s/m], per axis (x, y, z)."""
+    """Position-loop gains of eq. (3); k_x [N/m], k_v [N s/m], per axis (x, y, z). Defaults: the CasADi design
+    shipped in control/default_gains.json (see control/design.py)."""
 
-    k_x: tuple[float, float, float] = (5.6, 5.6, 8.0)
-    k_v: tuple[float, float, float] = (3.4, 3.4, 4.3)
+    k_x: tuple[float, float, float] = tuple(_DESIGN["position"]["k_x"])
+    k_v: tuple[float, float, float] = tuple(_DESIGN["position"]["k_v"])
     max_tilt: float = math.radians(40.0)
     """Commanded tilt bound [rad]: the horizontal demand is scaled down beyond it."""
     max_position_error: float = 1.0
@@ -34,10 +37,11 @@ class PositionGains:
 
 @dataclass(frozen=True)
 class AttitudeGains:
-    """Attitude-loop gains of eq. (3): k_R [N m / rad], k_Omega [N m s / rad], per body axis."""
+    """Attitude-loop gains of eq. (3): k_R [N m / rad], k_Omega [N m s / rad], per body axis. Defaults: the
+    CasADi design shipped in control/default_gains.json."""
 
-    k_R: tuple[float, float, float] = (1.5, 1.5, 0.8)
-    k_Omega: tuple[float, float, float] = (0.14, 0.14, 0.12)
+    k_R: tuple[float, float, float] = tuple(_DESIGN["attitude"]["k_R"])
+    k_Omega: tuple[float, float, float] = tuple(_DESIGN["attitude"]["k_Omega"])
 
 
 @dataclass
