@@ -56,38 +56,56 @@ class AttitudeCommand:
     acc_cmd_w: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
 
+def _dot(a, b) -> float:
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _cross(a, b) -> tuple[float, float, float]:
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def _lin(*terms) -> tuple[float, float, float]:
+    """sum of c * v over (c, v) pairs, for 3-vectors."""
+    return (sum(c * v[0] for c, v in terms), sum(c * v[1] for c, v in terms), sum(c * v[2] for c, v in terms))
+
+
 def normalize_with_derivatives(x, dx, ddx):
-    """u = x/|x| and its first two time derivatives, given those of x. Shapes (3,)."""
-    n = math.sqrt(x @ x)
-    u = x / n
-    dn = (x @ dx) / n
-    ddn = (dx @ dx + x @ ddx - dn * dn) / n
-    du = dx / n - x * (dn / n**2)
-    ddu = ddx / n - 2.0 * dx * (dn / n**2) - x * (ddn / n**2) + 2.0 * x * (dn * dn / n**3)
+    """u = x/|x| and its first two time derivatives, given those of x (3-vectors; tuples returned)."""
+    n = math.sqrt(_dot(x, x))
+    dn = _dot(x, dx) / n
+    ddn = (_dot(dx, dx) + _dot(x, ddx) - dn * dn) / n
+    u = _lin((1.0 / n, x))
+    du = _lin((1.0 / n, dx), (-dn / n**2, x))
+    ddu = _lin((1.0 / n, ddx), (-2.0 * dn / n**2, dx), (-ddn / n**2 + 2.0 * dn * dn / n**3, x))
     return u, du, ddu
+
+
+def _cross_derivatives(a, da, dda, b, db, ddb):
+    """a x b and its first two derivatives (Leibniz)."""
+    c = _cross(a, b)
+    dc = _lin((1.0, _cross(da, b)), (1.0, _cross(a, db)))
+    ddc = _lin((1.0, _cross(dda, b)), (2.0, _cross(da, db)), (1.0, _cross(a, ddb)))
+    return c, dc, ddc
 
 
 def attitude_from_force(F, dF, ddF, yaw, dyaw, ddyaw):
     """Commanded attitude and its body rate / acceleration from the desired force F = m (a - g e3)
-    (world, NED) and yaw. Returns (R_c, Omega_c, dOmega_c)."""
-    b3, db3, ddb3 = normalize_with_derivatives(-F, -dF, -ddF)
+    (world, NED) and yaw [rad] with its derivatives. Returns (R_c (3, 3), Omega_c (3,), dOmega_c (3,)).
+
+    R_c = [b1 b2 b3] with b3 = -F/|F| (thrust along -b3) and b2 = b3 x b1d / |.|; the rates follow from
+    Omega^ = R^T dR: Omega = (b3.db2, b1.db3, b2.db1), and dOmega by differentiating those dot products."""
+    b3, db3, ddb3 = normalize_with_derivatives((-F[0], -F[1], -F[2]), (-dF[0], -dF[1], -dF[2]),
+                                               (-ddF[0], -ddF[1], -ddF[2]))
     cy, sy = math.cos(yaw), math.sin(yaw)
-    b1d = np.array([cy, sy, 0.0])
-    db1d = np.array([-sy, cy, 0.0]) * dyaw
-    ddb1d = np.array([-cy, -sy, 0.0]) * dyaw**2 + np.array([-sy, cy, 0.0]) * ddyaw
-    C = cross(b3, b1d)
-    dC = cross(db3, b1d) + cross(b3, db1d)
-    ddC = cross(ddb3, b1d) + 2.0 * cross(db3, db1d) + cross(b3, ddb1d)
-    b2, db2, ddb2 = normalize_with_derivatives(C, dC, ddC)
-    b1 = cross(b2, b3)
-    db1 = cross(db2, b3) + cross(b2, db3)
-    ddb1 = cross(ddb2, b3) + 2.0 * cross(db2, db3) + cross(b2, ddb3)
-    R = np.column_stack((b1, b2, b3))
-    dR = np.column_stack((db1, db2, db3))
-    ddR = np.column_stack((ddb1, ddb2, ddb3))
-    W = R.T @ dR
-    omega = vee(W)
-    domega = vee(R.T @ ddR - W @ W)
+    b1d = (cy, sy, 0.0)
+    db1d = (-sy * dyaw, cy * dyaw, 0.0)
+    ddb1d = (-cy * dyaw * dyaw - sy * ddyaw, -sy * dyaw * dyaw + cy * ddyaw, 0.0)
+    b2, db2, ddb2 = normalize_with_derivatives(*_cross_derivatives(b3, db3, ddb3, b1d, db1d, ddb1d))
+    b1, db1, ddb1 = _cross_derivatives(b2, db2, ddb2, b3, db3, ddb3)
+    R = np.array([[b1[0], b2[0], b3[0]], [b1[1], b2[1], b3[1]], [b1[2], b2[2], b3[2]]])
+    omega = np.array([_dot(b3, db2), _dot(b1, db3), _dot(b2, db1)])
+    domega = np.array([_dot(db3, db2) + _dot(b3, ddb2), _dot(db1, db3) + _dot(b1, ddb3),
+                       _dot(db2, db1) + _dot(b2, ddb1)])
     return R, omega, domega
 
 

@@ -14,6 +14,7 @@ import numpy as np
 from bridge.pipe import pipe_pair
 from control import so3
 from control.params import QuadrotorParams
+from evaluation.trajectory import rots_to_quats
 from phonepilot.phone import Phone, StateEstimate
 from phonepilot.seeds import sensor_rng
 from sim.autopilot import Autopilot, AutopilotOptions
@@ -24,18 +25,25 @@ from sim.vicon import Vicon, ViconOptions
 
 @dataclass
 class FlightLog:
-    """Per control step (200 Hz) arrays, filled by the runner; see :meth:`as_arrays`."""
+    """Per control step (200 Hz) rows, filled by the runner; :meth:`as_arrays` derives the rest at the end
+    (quaternions, tilt, the Vicon recording), vectorised, off the hot path."""
 
     rows: dict = field(default_factory=lambda: {k: [] for k in (
-        "t", "p_w", "v_w", "q_wxyz", "omega_b", "p_d", "v_d", "a_d", "yaw_d", "q_d", "phase", "thrust",
-        "tilt_deg", "motor_f", "vicon_p", "vicon_q", "imu_accel_b", "imu_gyro_b")})
+        "t", "p_w", "v_w", "R_wb", "omega_b", "p_d", "v_d", "a_d", "yaw_d", "R_d", "phase", "thrust",
+        "motor_f", "imu_accel_b", "imu_gyro_b")})
 
     def append(self, **kw) -> None:
         for k, v in kw.items():
             self.rows[k].append(v)
 
-    def as_arrays(self) -> dict[str, np.ndarray]:
-        return {k: np.asarray(v) for k, v in self.rows.items()}
+    def as_arrays(self, vicon: Vicon) -> dict[str, np.ndarray]:
+        a = {k: np.asarray(v) for k, v in self.rows.items()}
+        R_wb, R_d = a.pop("R_wb").reshape(-1, 3, 3), a.pop("R_d").reshape(-1, 3, 3)
+        a["q_wxyz"] = rots_to_quats(R_wb)
+        a["q_d"] = rots_to_quats(R_d)
+        a["tilt_deg"] = np.degrees(np.arccos(np.clip(R_wb[:, 2, 2], -1.0, 1.0)))
+        a["vicon_p"], a["vicon_q"] = vicon.measure_batch(a["p_w"].reshape(-1, 3), R_wb)
+        return a
 
 
 @dataclass
@@ -105,7 +113,7 @@ class LockstepFlight:
         wall = time.perf_counter() - wall0
         completed = (not crashed) and n_steps * self.dt >= self.mission.duration - 1e-6
         ep = self.autopilot.endpoint
-        return FlightResult(log.as_arrays(), PHASES, completed, crashed, reason, self.vehicle.state.t, wall,
+        return FlightResult(log.as_arrays(self.vicon), PHASES, completed, crashed, reason, self.vehicle.state.t, wall,
                             {"mavlink_bad_packets": ep.bad_packets, "mavlink_received": ep.received,
                              "camera_frames": n_frames})
 
@@ -136,24 +144,21 @@ class LockstepFlight:
             if k % ap_every == 0:
                 veh.command_motors(ap.step(t, state.specific_force_b, state.omega_b))
             k1 = k + 1  # read the state back only if someone samples it at the next step
-            state = veh.step(k1 % ap_every == 0 or k1 % ctrl_every == 0 or k1 % 10 == 0
+            state = veh.step(k1 % ap_every == 0 or k1 % ctrl_every == 0 or k1 % 20 == 0
                              or (cam is not None and k1 * self.dt >= next_frame - 1e-9))
-            if k % 10 == 0:
+            if k % 20 == 0:
                 crashed, reason = self._crash_check(state)
                 if crashed:
                     return log, True, reason, n_frames
         return log, False, "", n_frames
 
     def _log(self, log: FlightLog, t: float, state, d, cmd, phase: str) -> None:
-        vs = self.vicon.measure(t, state.p_w, state.R_wb)
         imu = self.phone_imu.measure(t, state.specific_force_b, state.omega_b)
         R_d = cmd.R_c if cmd is not None else so3.from_euler_zyx(0.0, 0.0, d.yaw)
-        log.append(t=t, p_w=state.p_w, v_w=state.v_w, q_wxyz=so3.rot_to_quat(state.R_wb),
-                   omega_b=state.omega_b, p_d=d.p_w, v_d=d.v_w, a_d=d.a_w, yaw_d=d.yaw,
-                   q_d=so3.rot_to_quat(R_d), phase=PHASES.index(phase),
-                   thrust=cmd.thrust if cmd is not None else 0.0,
-                   tilt_deg=math.degrees(so3.tilt(state.R_wb)), motor_f=self.vehicle.motors.f.copy(),
-                   vicon_p=vs.p_wb, vicon_q=vs.q_wb_wxyz, imu_accel_b=imu.accel_b, imu_gyro_b=imu.gyro_b)
+        log.append(t=t, p_w=state.p_w, v_w=state.v_w, R_wb=state.R_wb, omega_b=state.omega_b, p_d=d.p_w,
+                   v_d=d.v_w, a_d=d.a_w, yaw_d=d.yaw, R_d=R_d, phase=PHASES.index(phase),
+                   thrust=cmd.thrust if cmd is not None else 0.0, motor_f=self.vehicle.motors.f,
+                   imu_accel_b=imu.accel_b, imu_gyro_b=imu.gyro_b)
 
     def _crash_check(self, s) -> tuple[bool, str]:
         if not np.all(np.isfinite(s.p_w)):

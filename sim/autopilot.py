@@ -65,7 +65,7 @@ class Autopilot:
         self.armed = False
         self.failsafe = False
         self.t = 0.0
-        self._f_model = np.zeros(4)
+        self._f_model = [0.0] * 4
         tau_m = params.motor_time_constant
         self._beta = 1.0 - math.exp(-self.dt / tau_m) if tau_m > 0 else 1.0
         self._beta_target = 1.0 - math.exp(-self.dt / max(options.compensated_time_constant, 1e-6))
@@ -117,14 +117,14 @@ class Autopilot:
     # --- loop --------------------------------------------------------------------------------------------
     def step(self, t: float, specific_force_b: np.ndarray, omega_b_true: np.ndarray) -> np.ndarray:
         """One loop at time t [s] given the true specific force and body rate (for the IMU model).
-        Returns the commanded motor forces (4,) [N]."""
+        Returns the commanded motor forces (4) [N]."""
         self.t = t
         self._receive()
         imu = self.imu.measure(t, specific_force_b, omega_b_true)
         omega = self._estimate(imu.gyro_b, imu.accel_b)
         sp = self.setpoint
         if not self.armed or sp is None:
-            self._f_model[:] = 0.0
+            self._f_model = [0.0] * 4
             return np.zeros(4)
         if t - sp.t > self.options.setpoint_timeout_s:
             self.failsafe = True
@@ -136,18 +136,22 @@ class Autopilot:
             R_c, omega_c, domega_c = self._R_c, sp.omega_c, self.omega_dot_c
             thrust = sp.thrust_norm * self.params.thrust_max
             if sp.thrust_norm <= 0.0:
-                self._f_model[:] = 0.0
+                self._f_model = [0.0] * 4
                 return np.zeros(4)
         M = self.attitude.moment(self.R_est, omega, R_c, omega_c, domega_c)
         f_des = self.mixer.mix(thrust, M)
         return self._compensate_lag(f_des)
 
-    def _compensate_lag(self, f_des: np.ndarray) -> np.ndarray:
+    def _compensate_lag(self, f_des) -> list[float]:
         """Command u so that the modelled motor state moves toward f_des at the compensated time constant."""
-        if not self.options.motor_lag_compensation:
-            u = f_des
-        else:
-            u = self._f_model + (f_des - self._f_model) * (self._beta_target / self._beta)
-        u = np.minimum(np.maximum(u, 0.0), self.params.motor_force_max)
-        self._f_model = self._f_model + self._beta * (u - self._f_model)
+        gain = self._beta_target / self._beta if self.options.motor_lag_compensation else None
+        hi, beta = self.params.motor_force_max, self._beta
+        u = []
+        model = []
+        for fm, fd in zip(self._f_model, f_des):
+            ui = fd if gain is None else fm + (fd - fm) * gain
+            ui = min(max(ui, 0.0), hi)
+            u.append(ui)
+            model.append(fm + beta * (ui - fm))
+        self._f_model = model
         return u

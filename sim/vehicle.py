@@ -10,6 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 import pybullet as pb
 
+from control import so3
 from control.mixer import allocation_matrix
 from control.params import GRAVITY, QuadrotorParams
 from sim import frames
@@ -55,32 +56,37 @@ class Vehicle:
         self.A = allocation_matrix(params.arm_length, params.yaw_coefficient)
         self.motors = Motors(params.motor_time_constant if motor_lag else 0.0, 0.0, params.motor_force_max, dt)
         self._drag = np.array(params.linear_drag)
+        self._has_drag = bool(self._drag.any())
         self.t = 0.0
-        self.state = self._read(np.zeros(3), np.zeros(3))
+        self.state = self._read()
 
-    def _read(self, v_prev_w: np.ndarray, a_fallback: np.ndarray) -> RigidBodyState:
+    def _read(self) -> RigidBodyState:
         c = self.client
         pos, q = pb.getBasePositionAndOrientation(self.body, physicsClientId=c)
         lin, ang = pb.getBaseVelocity(self.body, physicsClientId=c)
-        R_p = np.array(pb.getMatrixFromQuaternion(q)).reshape(3, 3)
-        R_wb = frames.rot_p_to_w(R_p)
-        v_w = frames.vec_p_to_w(lin)
-        omega_b = R_wb.T @ frames.vec_p_to_w(ang)
-        return RigidBodyState(self.t, frames.vec_p_to_w(pos), v_w, R_wb, omega_b, a_fallback)
+        R_wb = so3.quat_to_rot(frames.quat_xyzw_p_to_wxyz_w(q))
+        omega_w = (ang[0], -ang[1], -ang[2])
+        omega_b = np.array([R_wb[0, 0] * omega_w[0] + R_wb[1, 0] * omega_w[1] + R_wb[2, 0] * omega_w[2],
+                            R_wb[0, 1] * omega_w[0] + R_wb[1, 1] * omega_w[1] + R_wb[2, 1] * omega_w[2],
+                            R_wb[0, 2] * omega_w[0] + R_wb[1, 2] * omega_w[1] + R_wb[2, 2] * omega_w[2]])
+        return RigidBodyState(self.t, np.array([pos[0], -pos[1], -pos[2]]), np.array([lin[0], -lin[1], -lin[2]]),
+                              R_wb, omega_b, np.zeros(3))
 
     def command_motors(self, u: np.ndarray) -> None:
         """Commanded motor forces (4,) [N]; limits and lag apply."""
         self.motors.command(u)
 
-    def apply_forces(self) -> np.ndarray:
-        """Apply this step's rotor and drag forces to the body (before stepSimulation). Returns f (4,)."""
-        f = self.motors.step()
-        w = self.A @ f
+    def apply_forces(self) -> list[float]:
+        """Apply this step's rotor and drag forces to the body (before stepSimulation). Returns f (4) [N]."""
+        f1, f2, f3, f4 = f = self.motors.step()
+        d, cq = self.params.arm_length, self.params.yaw_coefficient
+        tau = f1 + f2 + f3 + f4  # eq. (2)
+        M1, M2, M3 = d * (f4 - f2), d * (f1 - f3), cq * (f2 + f4 - f1 - f3)
         c = self.client
         # Thrust along -b3 (FRD) is +z in the FLU body; FLU moment = D M.
-        pb.applyExternalForce(self.body, -1, [0.0, 0.0, w[0]], [0.0, 0.0, 0.0], pb.LINK_FRAME, physicsClientId=c)
-        pb.applyExternalTorque(self.body, -1, [w[1], -w[2], -w[3]], pb.LINK_FRAME, physicsClientId=c)
-        if self._drag.any():
+        pb.applyExternalForce(self.body, -1, (0.0, 0.0, tau), (0.0, 0.0, 0.0), pb.LINK_FRAME, physicsClientId=c)
+        pb.applyExternalTorque(self.body, -1, (M1, -M2, -M3), pb.LINK_FRAME, physicsClientId=c)
+        if self._has_drag:
             s = self.state
             drag_w = s.R_wb @ (-self._drag * (s.R_wb.T @ s.v_w))
             pb.applyExternalForce(self.body, -1, frames.vec_w_to_p(drag_w).tolist(),
@@ -95,7 +101,7 @@ class Vehicle:
         if not read:
             return self.state
         prev = self.state
-        s = self._read(prev.v_w, prev.a_w)
+        s = self._read()
         s.a_w = (s.v_w - prev.v_w) / (self.t - prev.t)
         self.state = s
         return s
@@ -122,7 +128,7 @@ class Vehicle:
         omega_w = R_wb @ np.asarray(omega_b, float)
         pb.resetBaseVelocity(self.body, frames.vec_w_to_p(np.asarray(v_w, float)).tolist(),
                              frames.vec_w_to_p(omega_w).tolist(), physicsClientId=c)
-        self.state = self._read(np.zeros(3), np.zeros(3))
+        self.state = self._read()
         self.state.v_w = np.asarray(v_w, float)
 
 

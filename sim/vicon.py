@@ -32,6 +32,16 @@ class Vicon:
         self.options = options
         self.rng = rng
 
+    def measure_batch(self, p_wb: np.ndarray, R_wb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Noisy poses for a whole recording: p_wb (N, 3), R_wb (N, 3, 3) -> (p (N, 3), q_wxyz (N, 4))."""
+        from scipy.spatial.transform import Rotation
+        n = self.rng.standard_normal((len(p_wb), 6))
+        p = p_wb + self.options.position_noise * n[:, :3]
+        R = Rotation.from_matrix(R_wb) * Rotation.from_rotvec(self.options.attitude_noise * n[:, 3:])
+        q_xyzw = R.as_quat()
+        q = np.column_stack((q_xyzw[:, 3], q_xyzw[:, :3]))
+        return p, q * np.where(q[:, :1] < 0, -1.0, 1.0)
+
     def measure(self, t: float, p_wb: np.ndarray, R_wb: np.ndarray) -> ViconSample:
         n = self.rng.standard_normal(6)
         p = p_wb + self.options.position_noise * n[:3]
