@@ -64,27 +64,26 @@ def _cross(a, b) -> tuple[float, float, float]:
     return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
 
 
-def _lin(*terms) -> tuple[float, float, float]:
-    """sum of c * v over (c, v) pairs, for 3-vectors."""
-    return (sum(c * v[0] for c, v in terms), sum(c * v[1] for c, v in terms), sum(c * v[2] for c, v in terms))
-
-
 def normalize_with_derivatives(x, dx, ddx):
     """u = x/|x| and its first two time derivatives, given those of x (3-vectors; tuples returned)."""
     n = math.sqrt(_dot(x, x))
     dn = _dot(x, dx) / n
     ddn = (_dot(dx, dx) + _dot(x, ddx) - dn * dn) / n
-    u = _lin((1.0 / n, x))
-    du = _lin((1.0 / n, dx), (-dn / n**2, x))
-    ddu = _lin((1.0 / n, ddx), (-2.0 * dn / n**2, dx), (-ddn / n**2 + 2.0 * dn * dn / n**3, x))
+    a, b = 1.0 / n, -dn / n**2
+    c, e = -2.0 * dn / n**2, -ddn / n**2 + 2.0 * dn * dn / n**3
+    u = (a * x[0], a * x[1], a * x[2])
+    du = (a * dx[0] + b * x[0], a * dx[1] + b * x[1], a * dx[2] + b * x[2])
+    ddu = (a * ddx[0] + c * dx[0] + e * x[0], a * ddx[1] + c * dx[1] + e * x[1], a * ddx[2] + c * dx[2] + e * x[2])
     return u, du, ddu
 
 
 def _cross_derivatives(a, da, dda, b, db, ddb):
     """a x b and its first two derivatives (Leibniz)."""
     c = _cross(a, b)
-    dc = _lin((1.0, _cross(da, b)), (1.0, _cross(a, db)))
-    ddc = _lin((1.0, _cross(dda, b)), (2.0, _cross(da, db)), (1.0, _cross(a, ddb)))
+    p, q = _cross(da, b), _cross(a, db)
+    dc = (p[0] + q[0], p[1] + q[1], p[2] + q[2])
+    r, s, t = _cross(dda, b), _cross(da, db), _cross(a, ddb)
+    ddc = (r[0] + 2.0 * s[0] + t[0], r[1] + 2.0 * s[1] + t[1], r[2] + 2.0 * s[2] + t[2])
     return c, dc, ddc
 
 

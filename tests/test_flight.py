@@ -54,7 +54,6 @@ def test_figure8_at_2p3_mps_tracks_within_3_cm_with_tilt_near_30_degrees():
     assert 25.0 <= m["tracking"]["tilt_max_deg"] <= 35.0
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("speed", [0.5, 0.9, 1.8])
 def test_figure8_tracks_within_2_cm(speed):
     m = fly_metrics(experiment="figure8", speed=speed)
@@ -62,7 +61,6 @@ def test_figure8_tracks_within_2_cm(speed):
     assert m["tracking"]["position_rmse_m"]["norm"] <= 0.02
 
 
-@pytest.mark.slow
 def test_step_response_reaches_within_10_cm_in_1p2_s_with_little_overshoot():
     m = fly_metrics(experiment="step")
     assert m["completed"], m["status"]
@@ -71,8 +69,40 @@ def test_step_response_reaches_within_10_cm_in_1p2_s_with_little_overshoot():
         assert m["step"]["overshoot"][axis] <= 0.10, m["step"]
 
 
-@pytest.mark.slow
 def test_ces_mission_completes():
     m = fly_metrics(experiment="ces", speed=1.0)
     assert m["completed"], m["status"]
     assert m["tracking"]["position_rmse_m"]["norm"] <= 0.02
+
+
+def test_rendered_camera_pipeline_is_deterministic_and_delivers_every_frame_after_its_latency():
+    from sim.camera_sources import RenderedSource
+    config = FlightConfig(experiment="figure8", speed=2.3)
+    mission = build_mission(config)
+
+    def fly():
+        frames = []
+        f = LockstepFlight(mission, 2, room_builder=lambda c, s: build_room(c, "grasp_lab", s),
+                           camera_factory=lambda c, room, s: RenderedSource("grasp_lab", s, CameraModel(), 11),
+                           on_frame=frames.append)
+        try:
+            result = f.run(duration=1.0)
+        finally:
+            f.close()
+        return result, frames
+
+    (ra, fa), (rb, fb) = fly(), fly()
+    assert [x.frame_index for x in fa] == list(range(len(fa))) and len(fa) >= 29
+    assert all(np.array_equal(x.gray, y.gray) for x, y in zip(fa, fb))
+    assert np.array_equal(ra.log["p_w"], rb.log["p_w"])
+    assert fa[0].gray.shape == (240, 320) and fa[0].gray.std() > 10  # a textured image, not a blank one
+
+
+@pytest.mark.slow
+def test_whole_figure8_with_the_rendered_camera_completes():
+    config = FlightConfig(experiment="figure8", speed=0.9, camera="render")
+    mission, result, _, _, _ = run_flight(config)
+    m = compute_metrics(config, mission, result)
+    assert m["completed"], m["status"]
+    assert m["link"]["camera_frames"] >= 30 * 60
+
