@@ -72,7 +72,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "design":
             from control.design import design_gains, print_design, write_default_gains
             result = design_gains()
-            print(print_design(result))
+            print_design(result)  # prints the block
             if args.write:
                 print(f"wrote {write_default_gains(result)}")
             return 0
