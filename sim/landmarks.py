@@ -85,16 +85,32 @@ class LandmarkCamera:
         o, m = self.options, self.model
         R_wc, p_wc = np.asarray(R_wc, float), np.asarray(p_wc, float)
         lm = self.room.landmarks_w
-        uv, z = m.project_world(lm, R_wc, p_wc)
-        to_cam = p_wc - lm
+        z = (lm - p_wc) @ R_wc[:, 2]  # depth along the optical axis, before projecting anything
+        front = np.flatnonzero((z > o.min_depth) & (z < o.max_depth))
+        to_cam = p_wc - lm[front]
         dist = np.linalg.norm(to_cam, axis=1)
-        cos_inc = np.einsum("ij,ij->i", to_cam, self.room.landmark_normals_w) / np.maximum(dist, 1e-9)
-        ok = (z > o.min_depth) & (z < o.max_depth) & (cos_inc > np.cos(np.radians(o.max_incidence_deg)))
-        ok[ok] &= m.in_image(uv[ok], o.border_px)
-        idx = np.flatnonzero(ok)
+        cos_inc = np.einsum("ij,ij->i", to_cam, self.room.landmark_normals_w[front]) / np.maximum(dist, 1e-9)
+        front = front[cos_inc > np.cos(np.radians(o.max_incidence_deg))]
+        uv = np.zeros((len(lm), 2))
+        uv[front] = m.project_world(lm[front], R_wc, p_wc)[0]
+        idx = front[m.in_image(uv[front], o.border_px)]
         if idx.size == 0:
             return idx.astype(np.int64), np.zeros((0, 2))
-        # occlusion: ray from the camera centre to a little beyond the landmark
+        # Occlusion. The room's shell is convex, so only its props (room.obstacles) can hide a landmark:
+        # rays are cast (pybullet) only for sight lines that pass through a prop's box.
+        maybe = _segments_hit_boxes(p_wc, lm[idx], self.room.obstacles, o.surface_tolerance)
+        clear = idx[~maybe]
+        idx_test = idx[maybe]
+        if idx_test.size == 0:
+            return clear, uv[clear]
+        seen = self._ray_visible(p_wc, idx_test)
+        keep = np.sort(np.concatenate([clear, idx_test[seen]]))
+        return keep, uv[keep]
+
+    def _ray_visible(self, p_wc: np.ndarray, idx: np.ndarray) -> np.ndarray:
+        """pybullet rays from the camera centre to a little beyond each landmark: True where the first hit
+        is the landmark's own surface."""
+        o = self.options
         eye_p = D @ p_wc
         targets = self._landmarks_p[idx]
         d = targets - eye_p
@@ -105,8 +121,7 @@ class LandmarkCamera:
                               collisionFilterMask=RAY_GROUP, physicsClientId=self.client_id)
         frac = np.array([h[2] if h[0] >= 0 else 2.0 for h in hits])
         hit_dist = frac * length * ext
-        seen = np.abs(hit_dist - length) < o.surface_tolerance
-        return idx[seen], uv[idx[seen]]
+        return np.abs(hit_dist - length) < o.surface_tolerance
 
     def observe(self, t_capture: float, R_wc: np.ndarray, p_wc: np.ndarray) -> CameraObservation:
         """One frame captured at t_capture [s] from the camera pose (R_wc (3, 3), p_wc (3,)) in NED."""
@@ -139,3 +154,19 @@ class LandmarkCamera:
         order = np.argsort(ids, kind="stable")
         return CameraObservation(float(t_capture), ids[order], np.ascontiguousarray(uv[order], dtype=np.float64),
                                  idx[order].astype(np.int64))
+
+
+def _segments_hit_boxes(p0: np.ndarray, p1: np.ndarray, boxes, pad: float) -> np.ndarray:
+    """For segments p0 (3,) -> p1 (N, 3): True where a segment meets any axis-aligned box (lo, hi) grown by
+    ``pad`` [m] (slab test, vectorised)."""
+    hit = np.zeros(len(p1), dtype=bool)
+    d = p1 - p0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / d
+        for lo, hi in boxes:
+            t0 = (np.asarray(lo) - pad - p0) * inv
+            t1 = (np.asarray(hi) + pad - p0) * inv
+            t_near = np.nanmax(np.minimum(t0, t1), axis=1)
+            t_far = np.nanmin(np.maximum(t0, t1), axis=1)
+            hit |= (t_near <= t_far) & (t_far >= 0.0) & (t_near <= 1.0)
+    return hit
