@@ -73,18 +73,24 @@ class ImuModel:
         self._sig_g = o.gyro_noise_density / math.sqrt(self.dt)
         self._walk_a = o.accel_bias_walk * math.sqrt(self.dt)
         self._walk_g = o.gyro_bias_walk * math.sqrt(self.dt)
-        self._noise = np.empty((0, 12))
+        self._extra_a = self._extra_g = np.empty((0, 3))
+        self._k = 0
+
+    def _next_block(self, n: int = 512) -> None:
+        """Draw the next n samples' noise at once: biases walk (cumulative sums), white noise on top."""
+        z = self.rng.standard_normal((n, 12))
+        b_a = self.b_a + self._walk_a * np.cumsum(z[:, 6:9], axis=0)
+        b_g = self.b_g + self._walk_g * np.cumsum(z[:, 9:12], axis=0)
+        self._extra_a = b_a + self._sig_a * z[:, 0:3]
+        self._extra_g = b_g + self._sig_g * z[:, 3:6]
+        self._bias_a, self._bias_g = b_a, b_g
         self._k = 0
 
     def measure(self, t: float, specific_force_b: np.ndarray, omega_b: np.ndarray) -> ImuSample:
         """Advance the biases one sample and return the reading at time t [s]."""
-        if self._k == len(self._noise):  # draw in blocks: the same stream as 12 at a time, less overhead
-            self._noise = self.rng.standard_normal((512, 12))
-            self._k = 0
-        n = self._noise[self._k]
+        if self._k == len(self._extra_a):
+            self._next_block()
+        k = self._k
         self._k += 1
-        self.b_a = self.b_a + self._walk_a * n[6:9]
-        self.b_g = self.b_g + self._walk_g * n[9:12]
-        accel = self.A_a @ specific_force_b + (self.b_a + self._sig_a * n[0:3])
-        gyro = self.A_g @ omega_b + (self.b_g + self._sig_g * n[3:6])
-        return ImuSample(t, accel, gyro)
+        self.b_a, self.b_g = self._bias_a[k], self._bias_g[k]
+        return ImuSample(t, self.A_a @ specific_force_b + self._extra_a[k], self.A_g @ omega_b + self._extra_g[k])
