@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -47,7 +48,10 @@ def config_from_args(a: argparse.Namespace) -> FlightConfig:
                               ("camera", a.camera), ("seed", a.seed)) if v is not None}
     if a.no_motor_lag:
         over["motor_lag"] = False
-    return replace(base, **over).validate()
+    config = replace(base, **over).validate()
+    if a.speed is not None and config.experiment == "step":
+        print("phonepilot: note: --speed is not used by the step experiment (raw setpoint jumps)", file=sys.stderr)
+    return config
 
 
 def _default_out(c: FlightConfig) -> Path:
@@ -85,6 +89,12 @@ def main(argv: list[str] | None = None) -> int:
     except (OSError, ValueError) as e:
         print(f"phonepilot: error: {e}", file=sys.stderr)
         return 2
+    except Exception as e:  # a bug: one line for the user, the traceback on request
+        if os.environ.get("PHONEPILOT_DEBUG"):
+            raise
+        print(f"phonepilot: internal error: {type(e).__name__}: {e} (set PHONEPILOT_DEBUG=1 for the traceback)",
+              file=sys.stderr)
+        return 1
     return 1
 
 

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 EXPERIMENTS = ("step", "figure8", "ces")
@@ -11,6 +11,9 @@ ESTIMATORS = ("truth",)
 CAMERAS = ("render", "landmarks")
 ROOM_OF = {"step": "grasp_lab", "figure8": "grasp_lab", "ces": "ces_stage"}
 MAX_SPEED = 3.0
+AUTOPILOT_HZ = 500  # the simulated autopilot's loop rate; physics_hz must be a multiple of it
+# Keys a run's config.json carries beside the options (ignored when the file is read back).
+RUN_METADATA_KEYS = ("room", "schema_version", "vehicle", "mission", "run")
 
 
 class ConfigError(ValueError):
@@ -22,7 +25,8 @@ class FlightConfig:
     experiment: str = "figure8"
     """One of step, figure8, ces (the paper's Sec. V)."""
     speed: float = 0.9
-    """Peak speed of the tracked trajectory [m/s], in (0, 3]; the paper flew 0.5, 0.9, 1.8, 2.3."""
+    """Peak speed of the tracked trajectory [m/s], in (0, 3]; the paper flew 0.5, 0.9, 1.8, 2.3. figure8 and
+    ces use it; step (raw setpoint jumps) does not."""
     estimator: str = "truth"
     """Where the controller's state comes from: truth (the simulator's state)."""
     camera: str = "render"
@@ -33,48 +37,60 @@ class FlightConfig:
     """First-order motor lag (30 ms) on; off gives ideal motors."""
     linear_drag: tuple[float, float, float] = (0.0, 0.0, 0.0)
     """Body-frame linear drag coefficients [N s/m]."""
-    physics_hz: float = 1000.0
-    control_hz: float = 200.0
-    rerun: str | None = None
-    """Write a rerun recording to this .rrd path (None: no recording)."""
+    physics_hz: int = 1000
+    """Physics rate [Hz]: a multiple of the autopilot's 500 Hz and of control_hz."""
+    control_hz: int = 200
+    """Phone control loop and phone IMU rate [Hz]."""
 
     @property
     def room(self) -> str:
         return ROOM_OF[self.experiment]
 
     def validate(self) -> "FlightConfig":
-        if self.experiment not in EXPERIMENTS:
-            raise ConfigError(f"unknown experiment {self.experiment!r}; choose one of {', '.join(EXPERIMENTS)}")
-        if self.estimator not in ESTIMATORS:
-            raise ConfigError(f"unknown estimator {self.estimator!r}; choose one of {', '.join(ESTIMATORS)}")
-        if self.camera not in CAMERAS:
-            raise ConfigError(f"unknown camera {self.camera!r}; choose one of {', '.join(CAMERAS)}")
-        if not isinstance(self.speed, (int, float)) or not math.isfinite(self.speed) or not (
-                0.0 < self.speed <= MAX_SPEED):
-            raise ConfigError(f"speed must be in (0, {MAX_SPEED:g}] m/s, got {self.speed!r}")
-        if not isinstance(self.seed, int) or self.seed < 0:
+        def choice(name, valid):
+            v = getattr(self, name)
+            if v not in valid:
+                raise ConfigError(f"unknown {name} {v!r}; choose one of {', '.join(valid)}")
+
+        choice("experiment", EXPERIMENTS)
+        choice("estimator", ESTIMATORS)
+        choice("camera", CAMERAS)
+        s = self.speed
+        if isinstance(s, bool) or not isinstance(s, (int, float)) or not math.isfinite(s) or not 0.0 < s <= MAX_SPEED:
+            raise ConfigError(f"speed must be in (0, {MAX_SPEED:g}] m/s, got {s!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ConfigError(f"seed must be a non-negative integer, got {self.seed!r}")
-        if len(self.linear_drag) != 3 or any((not math.isfinite(c)) or c < 0 for c in self.linear_drag):
-            raise ConfigError(f"linear_drag must be three finite values >= 0, got {self.linear_drag!r}")
-        if self.physics_hz < 200 or self.control_hz <= 0 or self.physics_hz % self.control_hz:
-            raise ConfigError("physics_hz must be >= 200 and a multiple of control_hz")
+        if not isinstance(self.motor_lag, bool):
+            raise ConfigError(f"motor_lag must be true or false, got {self.motor_lag!r}")
+        d = self.linear_drag
+        if (not isinstance(d, tuple) or len(d) != 3
+                or any(isinstance(c, bool) or not isinstance(c, (int, float)) or not math.isfinite(c) or c < 0
+                       for c in d)):
+            raise ConfigError(f"linear_drag must be three finite numbers >= 0 [N s/m], got {d!r}")
+        for name in ("physics_hz", "control_hz"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
+                raise ConfigError(f"{name} must be a positive integer [Hz], got {v!r}")
+        if self.physics_hz % AUTOPILOT_HZ or self.physics_hz % self.control_hz:
+            raise ConfigError(f"physics_hz ({self.physics_hz}) must be a multiple of the autopilot's "
+                              f"{AUTOPILOT_HZ} Hz and of control_hz ({self.control_hz})")
         return self
 
     def to_dict(self) -> dict:
         d = asdict(self)
         d["linear_drag"] = list(self.linear_drag)
-        d["room"] = self.room
         return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "FlightConfig":
         known = {f.name for f in fields(cls)}
-        unknown = set(d) - known - {"room", "schema_version", "vehicle", "autopilot", "gains", "version"}
+        unknown = set(d) - known - set(RUN_METADATA_KEYS)
         if unknown:
             raise ConfigError(f"unknown option(s) {sorted(unknown)}; known: {sorted(known)}")
         kw = {k: v for k, v in d.items() if k in known}
         if "linear_drag" in kw:
-            kw["linear_drag"] = tuple(float(x) for x in kw["linear_drag"])
+            drag = kw["linear_drag"]
+            kw["linear_drag"] = tuple(drag) if isinstance(drag, (list, tuple)) else drag
         return cls(**kw).validate()
 
     @classmethod
@@ -84,7 +100,7 @@ class FlightConfig:
             d = json.loads(p.read_text())
         except OSError as e:
             raise ConfigError(f"cannot read config file {p}: {e.strerror}") from None
-        except json.JSONDecodeError as e:
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
             raise ConfigError(f"config file {p} is not valid JSON: {e}") from None
         if not isinstance(d, dict):
             raise ConfigError(f"config file {p} must hold a JSON object")

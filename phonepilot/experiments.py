@@ -6,8 +6,9 @@ from control import trajectories
 from control.minsnap import TrajectoryError
 from control.planner import MissionOptions
 from phonepilot.config import ConfigError, FlightConfig
+from sim.vehicle import FRAME_HALF_HEIGHT
 
-GROUND_Z = -0.041  # NED z of the body's centre resting on the floor (frame half-height 4 cm)
+GROUND_Z = -FRAME_HALF_HEIGHT - 1e-3  # NED z of the body's centre resting on the floor
 
 
 def build_mission(config: FlightConfig):

@@ -47,7 +47,7 @@ def run_flight(config: FlightConfig, progress: Callable[[float, float], None] | 
     params = QuadrotorParams(linear_drag=tuple(config.linear_drag))
     images: list[tuple[float, np.ndarray]] = []
 
-    def on_frame(frame):
+    def on_frame(frame, t_available):
         gray = getattr(frame, "gray", None)
         if gray is not None and frame.frame_index % RERUN_IMAGE_EVERY == 0:
             images.append((frame.t_capture, np.repeat(gray[:, :, None], 3, axis=2)))
@@ -67,10 +67,7 @@ def run_flight(config: FlightConfig, progress: Callable[[float, float], None] | 
 
 def compute_metrics(config: FlightConfig, mission, result) -> dict:
     L = result.log
-    phase_track = PHASES.index("track")
-    mask = L["phase"] == phase_track
-    if config.experiment == "step":
-        mask = L["t"] >= mission.metadata["track_start_s"]
+    mask = L["phase"] == PHASES.index("track")  # take-off, hover before/after and landing excluded
     m = {"schema_version": SCHEMA_VERSION, "experiment": config.experiment,
          "speed": config.speed if config.experiment != "step" else None,
          "estimator": config.estimator, "camera": config.camera, "seed": config.seed,
@@ -84,8 +81,10 @@ def compute_metrics(config: FlightConfig, mission, result) -> dict:
         m["tracking"] = tracking_metrics(L["t"], L["p_w"], L["v_w"], L["q_wxyz"], L["p_d"], L["v_d"], mask)
     if config.experiment == "step" and result.completed:
         md = mission.metadata
-        m["step"] = step_metrics(L["t"], L["p_w"], md["step_times_s"], md["step_axes"], md["step_sizes_m"],
-                                 p_d=L["p_d"])
+        # the last step's window ends with the tracking phase, not with the landing
+        w = L["t"] < md["track_end_s"]
+        m["step"] = step_metrics(L["t"][w], L["p_w"][w], md["step_times_s"], md["step_axes"],
+                                 md["step_sizes_m"], p_d=L["p_d"][w])
     return m
 
 
@@ -96,9 +95,11 @@ def write_run_folder(out: Path, config: FlightConfig, mission, result, images, r
     L = result.log
     with staged_folder(out) as tmp:
         cfg = config.to_dict()
-        cfg.update({"schema_version": SCHEMA_VERSION, "vehicle": QuadrotorParams(
-            linear_drag=tuple(config.linear_drag)).to_dict(), "mission": mission.metadata,
-            "python": platform.python_version(), "command": " ".join(sys.argv)})
+        cfg.update({"room": config.room, "schema_version": SCHEMA_VERSION,
+                    "vehicle": QuadrotorParams(linear_drag=tuple(config.linear_drag)).to_dict(),
+                    "mission": mission.metadata,
+                    "run": {"python": platform.python_version(), "command": " ".join(sys.argv),
+                            "phonepilot": _version()}})
         atomic_write_text(tmp / "config.json", json.dumps(cfg, indent=2, default=_json_default) + "\n")
         gt = PoseTrajectory(L["t"], L["vicon_p"], L["vicon_q"])
         truth = PoseTrajectory(L["t"], L["p_w"], L["q_wxyz"], L["v_w"])
@@ -111,11 +112,31 @@ def write_run_folder(out: Path, config: FlightConfig, mission, result, images, r
         write_report(tmp)
         if rerun_path is not None:
             from evaluation.rerun_log import RerunCamera, write_rerun
+            inside = _inside(rerun_path, out)
+            if inside is not None:  # e.g. --rerun RUN/flight.rrd: part of the run folder
+                rerun_path = tmp / inside
+                rerun_path.parent.mkdir(parents=True, exist_ok=True)
             cam = RerunCamera(model.width, model.height, model.fx, model.fy, model.cx, model.cy, model.T_bc,
                               tuple(images))
             flight = {"t": L["t"], "p_w": L["p_w"], "q_wxyz": L["q_wxyz"], "p_d": L["p_d"]}
             write_rerun(rerun_path, flight, room.boxes if room is not None else (), cam)
     return metrics
+
+
+def _inside(path: Path, folder: Path) -> Path | None:
+    """path relative to folder if it lies inside it, else None."""
+    try:
+        return Path(path).absolute().relative_to(Path(folder).absolute())
+    except ValueError:
+        return None
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+    try:
+        return version("phonepilot")
+    except PackageNotFoundError:
+        return "source tree"
 
 
 def _json_default(o):
@@ -137,10 +158,10 @@ def print_progress(t: float, T: float) -> None:
 
 
 def fly(config: FlightConfig, out: Path, rerun_path: Path | None = None, quiet: bool = False) -> dict:
-    from phonepilot.run_folder import check_writable_parent
-    check_writable_parent(out)
-    if rerun_path is not None:
-        check_writable_parent(rerun_path)
+    from phonepilot.run_folder import check_can_create
+    check_can_create(out)
+    if rerun_path is not None and _inside(rerun_path, out) is None:
+        check_can_create(rerun_path, "rerun recording")
     t0 = time.perf_counter()
     mission, result, images, room, model = run_flight(config, None if quiet else print_progress)
     if not quiet and sys.stderr.isatty():

@@ -6,20 +6,20 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import numpy as np
 
 from bridge.pipe import pipe_pair
 from control import so3
-from control.params import QuadrotorParams
+from control.params import GRAVITY, QuadrotorParams
 from evaluation.trajectory import rots_to_quats
 from phonepilot.phone import Phone, StateEstimate
 from phonepilot.seeds import sensor_rng
 from sim.autopilot import Autopilot, AutopilotOptions
 from sim.imu import ImuModel, ImuOptions
-from sim.vehicle import Vehicle, close_physics_client, new_physics_client
+from sim.vehicle import FRAME_HALF_HEIGHT, Vehicle, close_physics_client, new_physics_client
 from sim.vicon import Vicon, ViconOptions
 
 
@@ -58,6 +58,7 @@ class FlightResult:
     stats: dict = field(default_factory=dict)
 
 
+GRAVITY_W = np.array([0.0, 0.0, GRAVITY])
 PHASES = ["ground", "takeoff", "hover", "track", "land", "done"]
 
 
@@ -66,38 +67,45 @@ class LockstepFlight:
 
     room_builder(client, seed) -> room or None (an object with ``contains(p_w, margin)``).
     camera_factory(client, room, seed) -> a camera source (sim/camera_sources.py) or None.
-    on_frame(frame): called with each camera frame when it is delivered (after the camera latency).
+    on_frame(frame, t_available): called with each camera frame when it is delivered, at t_available [s]
+    (capture time + latency, on the control grid).
     """
 
     def __init__(self, mission, seed: int, params: QuadrotorParams = QuadrotorParams(),
                  position_gains=None, autopilot_options: AutopilotOptions = AutopilotOptions(),
                  room_builder: Callable | None = None, camera_factory: Callable | None = None,
-                 physics_hz: float = 1000.0, control_hz: float = 200.0, motor_lag: bool = True,
+                 physics_hz: int = 1000, control_hz: int = 200, motor_lag: bool = True,
                  p0_w=None, phone_imu: ImuOptions = ImuOptions(), vicon: ViconOptions = ViconOptions(),
                  on_frame: Callable | None = None):
+        ap_ratio, ctrl_ratio = physics_hz / autopilot_options.rate_hz, physics_hz / control_hz
+        if ap_ratio < 1 or ctrl_ratio < 1 or ap_ratio % 1 or ctrl_ratio % 1:
+            raise ValueError(f"physics_hz ({physics_hz}) must be a whole multiple of the autopilot rate "
+                             f"({autopilot_options.rate_hz}) and of control_hz ({control_hz})")
+        self.ap_every, self.ctrl_every = int(ap_ratio), int(ctrl_ratio)
+        self.physics_hz = physics_hz
         self.mission = mission
         self.params = params
-        self.dt = 1.0 / physics_hz
-        self.client = new_physics_client(self.dt)
-        self.room = room_builder(self.client, seed) if room_builder else None
-        if p0_w is None:
-            p0 = mission.sample(0.0).p_w.copy()
-            p0[2] = -0.04 - 1e-3  # resting on the floor: half the frame's height
-        else:
-            p0 = np.asarray(p0_w, float)
-        self.vehicle = Vehicle(self.client, params, p0, mission.sample(0.0).yaw, self.dt, motor_lag)
-        link_phone, link_ap = pipe_pair()
-        self.autopilot = Autopilot(params, link_ap, sensor_rng(seed, "autopilot_imu"), autopilot_options,
-                                   R0_wb=self.vehicle.state.R_wb)
-        kwargs = {} if position_gains is None else {"gains": position_gains}
-        self.phone = Phone(params, mission, link_phone, **kwargs)
-        self.phone_imu = ImuModel(phone_imu, sensor_rng(seed, "phone_imu"))
-        self.vicon = Vicon(vicon, sensor_rng(seed, "vicon"))
-        self.camera = camera_factory(self.client, self.room, seed) if camera_factory else None
-        self.ap_every = int(round(physics_hz / autopilot_options.rate_hz))
-        self.ctrl_every = int(round(physics_hz / control_hz))
-        self.physics_hz = physics_hz
         self.on_frame = on_frame
+        self.dt = 1.0 / physics_hz
+        self.camera = None
+        self.client = new_physics_client(self.dt)
+        try:
+            self.room = room_builder(self.client, seed) if room_builder else None
+            d0 = mission.sample(0.0)
+            p0 = np.array([d0.p_w[0], d0.p_w[1], -FRAME_HALF_HEIGHT - 1e-3]) if p0_w is None else np.asarray(
+                p0_w, float)
+            self.vehicle = Vehicle(self.client, params, p0, d0.yaw, self.dt, motor_lag)
+            link_phone, link_ap = pipe_pair()
+            self.autopilot = Autopilot(params, link_ap, sensor_rng(seed, "autopilot_imu"), autopilot_options,
+                                       R0_wb=self.vehicle.state.R_wb)
+            kwargs = {} if position_gains is None else {"gains": position_gains}
+            self.phone = Phone(params, mission, link_phone, **kwargs)
+            self.phone_imu = ImuModel(replace(phone_imu, rate_hz=float(control_hz)), sensor_rng(seed, "phone_imu"))
+            self.vicon = Vicon(vicon, sensor_rng(seed, "vicon"))
+            self.camera = camera_factory(self.client, self.room, seed) if camera_factory else None
+        except BaseException:
+            self.close()
+            raise
 
     def run(self, progress: Callable[[float, float], None] | None = None,
             duration: float | None = None) -> FlightResult:
@@ -108,27 +116,31 @@ class LockstepFlight:
         try:
             log, crashed, reason, n_frames = self._loop(n_steps, T, progress)
         finally:
-            if self.camera is not None:
-                self.camera.close()
+            self._close_camera()
         wall = time.perf_counter() - wall0
         completed = (not crashed) and n_steps * self.dt >= self.mission.duration - 1e-6
         ep = self.autopilot.endpoint
-        return FlightResult(log.as_arrays(self.vicon), PHASES, completed, crashed, reason, self.vehicle.state.t, wall,
+        return FlightResult(log.as_arrays(self.vicon), PHASES, completed, crashed, reason, self.vehicle.t, wall,
                             {"mavlink_bad_packets": ep.bad_packets, "mavlink_received": ep.received,
                              "camera_frames": n_frames})
 
     def _loop(self, n_steps: int, T: float, progress) -> tuple[FlightLog, bool, str, int]:
         log = FlightLog()
         veh, ap, phone, cam = self.vehicle, self.autopilot, self.phone, self.camera
-        ctrl_every, ap_every = self.ctrl_every, self.ap_every
+        ctrl_every, ap_every, dt = self.ctrl_every, self.ap_every, self.dt
         next_frame, frame_idx, n_frames = 0.0, 0, 0
         state = veh.state
+        # Each IMU sample integrates the acceleration over its own interval: keep v at its previous sample.
+        v_ap, v_phone = state.v_w, state.v_w
+        self._v_before_contact = 0.0
         for k in range(n_steps):
-            t = k * self.dt
+            t = k * dt
             if k % ctrl_every == 0:
+                a_phone = (state.v_w - v_phone) / (ctrl_every * dt)
+                v_phone = state.v_w
                 est = StateEstimate(t, state.p_w, state.v_w, state.R_wb, state.a_w)
                 d, cmd, phase = phone.step(est)
-                self._log(log, t, state, d, cmd, phase)
+                self._log(log, t, state, a_phone, d, cmd, phase)
                 if progress is not None and k % (ctrl_every * 200) == 0:
                     progress(t, T)
             if cam is not None:
@@ -140,20 +152,24 @@ class LockstepFlight:
                     for frame in cam.deliver(t):
                         n_frames += 1
                         if self.on_frame is not None:
-                            self.on_frame(frame)
+                            self.on_frame(frame, t)
             if k % ap_every == 0:
-                veh.command_motors(ap.step(t, state.specific_force_b, state.omega_b))
+                a_ap = (state.v_w - v_ap) / (ap_every * dt)
+                v_ap = state.v_w
+                f_b = state.R_wb.T @ (a_ap - GRAVITY_W)
+                veh.command_motors(ap.step(t, f_b, state.omega_b))
             k1 = k + 1  # read the state back only if someone samples it at the next step
             state = veh.step(k1 % ap_every == 0 or k1 % ctrl_every == 0 or k1 % 20 == 0
-                             or (cam is not None and k1 * self.dt >= next_frame - 1e-9))
-            if k % 20 == 0:
+                             or (cam is not None and k1 * dt >= next_frame - 1e-9))
+            if k1 % 20 == 0:  # on a freshly read state
                 crashed, reason = self._crash_check(state)
                 if crashed:
                     return log, True, reason, n_frames
         return log, False, "", n_frames
 
-    def _log(self, log: FlightLog, t: float, state, d, cmd, phase: str) -> None:
-        imu = self.phone_imu.measure(t, state.specific_force_b, state.omega_b)
+    def _log(self, log: FlightLog, t: float, state, a_w: np.ndarray, d, cmd, phase: str) -> None:
+        """One 200 Hz row; the phone IMU sample uses the mean acceleration a_w over its 5 ms interval."""
+        imu = self.phone_imu.measure(t, state.R_wb.T @ (a_w - GRAVITY_W), state.omega_b)
         R_d = cmd.R_c if cmd is not None else so3.from_euler_zyx(0.0, 0.0, d.yaw)
         log.append(t=t, p_w=state.p_w, v_w=state.v_w, R_wb=state.R_wb, omega_b=state.omega_b, p_d=d.p_w,
                    v_d=d.v_w, a_d=d.a_w, yaw_d=d.yaw, R_d=R_d, phase=PHASES.index(phase),
@@ -161,20 +177,32 @@ class LockstepFlight:
                    imu_accel_b=imu.accel_b, imu_gyro_b=imu.gyro_b)
 
     def _crash_check(self, s) -> tuple[bool, str]:
+        """Called every 20 ms on a fresh state. A touch-down counts as a crash when the vertical speed 20 ms
+        before the first contact exceeded 1.5 m/s (at contact pybullet has already stopped the body)."""
         if not np.all(np.isfinite(s.p_w)):
             return True, "non-finite state"
         if self.room is not None and not self.room.contains(s.p_w, 0.0):
             return True, f"left the room at p_w = {np.round(s.p_w, 2).tolist()}"
         if s.p_w[2] > 0.5:
             return True, "fell through the floor"
-        for normal_w in self.vehicle.touching():
+        touching = self.vehicle.touching()
+        for normal_w in touching:
             if abs(normal_w[2]) < 0.7:
                 return True, f"hit a wall or obstacle at p_w = {np.round(s.p_w, 2).tolist()}"
-            if s.v_w[2] > 1.5:
-                return True, f"hit the floor at {s.v_w[2]:.1f} m/s"
+            if self._v_before_contact > 1.5:
+                return True, f"hit the floor at {self._v_before_contact:.1f} m/s"
             if s.R_wb[2, 2] < 0.5:
                 return True, "tipped over on the floor"
+        if not touching:
+            self._v_before_contact = float(s.v_w[2])
         return False, ""
 
+    def _close_camera(self) -> None:
+        if self.camera is not None:
+            self.camera.close()
+            self.camera = None
+
     def close(self) -> None:
+        """Release the camera (render process) and the physics client; idempotent."""
+        self._close_camera()
         close_physics_client(self.client)

@@ -15,6 +15,7 @@ from control import so3
 from control.mixer import Mixer
 from control.params import QuadrotorParams
 from control.se3 import AttitudeController, AttitudeGains
+from sim.attitude_estimator import AttitudeEstimator, AttitudeEstimatorOptions
 from sim.imu import ImuModel, ImuOptions
 
 
@@ -24,22 +25,18 @@ class AutopilotOptions:
     """Attitude loop and IMU rate [Hz]."""
     imu: ImuOptions = field(default_factory=ImuOptions.autopilot)
     attitude_gains: AttitudeGains = field(default_factory=AttitudeGains)
-    k_external: float = 4.0
-    """Complementary-filter gain toward the phone's attitude (ATT_POS_MOCAP) [1/s]."""
-    k_accel: float = 0.3
-    """Gain toward gravity from the accelerometer when no external attitude arrives [1/s]."""
-    k_bias: float = 0.5
-    """Integral gain of the gyro-bias estimate [1/s^2]."""
-    external_timeout_s: float = 0.2
-    """External attitude older than this is ignored [s]."""
+    estimator: AttitudeEstimatorOptions = field(default_factory=AttitudeEstimatorOptions)
+    """The attitude estimator (gyro + the phone's ATT_POS_MOCAP, or gravity without it)."""
     setpoint_timeout_s: float = 0.5
-    """No setpoint for this long while armed -> failsafe: level attitude, slow descent [s]."""
+    """No setpoint received for this long while armed -> failsafe: level attitude, slow descent [s]."""
     motor_lag_compensation: bool = True
     """Invert the motors' first-order lag on the commanded forces."""
     compensated_time_constant: float = 0.006
     """Remaining lag after compensation [s] (smaller is more aggressive)."""
     angular_accel_feedforward: bool = True
     """Differentiate the received body rates to feed dOmega_c forward (SET_ATTITUDE_TARGET has no field)."""
+    propagate_setpoint: bool = True
+    """Between setpoints, advance R_c with Omega_c and Omega_c with dOmega_c instead of holding them."""
 
 
 class Autopilot:
@@ -55,13 +52,11 @@ class Autopilot:
         self.attitude = AttitudeController(params, options.attitude_gains)
         self.mixer = Mixer(params.arm_length, params.yaw_coefficient, params.motor_force_min,
                            params.motor_force_max)
-        self.R_est = np.eye(3) if R0_wb is None else np.array(R0_wb, float)
-        self.b_gyro = np.zeros(3)
+        self.estimator = AttitudeEstimator(options.estimator, self.dt, R0_wb)
         self.setpoint: AttitudeSetpoint | None = None
+        self.t_setpoint_rx = -math.inf  # when the setpoint arrived, on the autopilot's clock [s]
         self.omega_dot_c = np.zeros(3)
-        self.external: ExternalPose | None = None
-        self._R_ext = np.eye(3)
-        self._n_est = 0
+        self._R_c = np.eye(3)
         self.armed = False
         self.failsafe = False
         self.t = 0.0
@@ -70,63 +65,43 @@ class Autopilot:
         self._beta = 1.0 - math.exp(-self.dt / tau_m) if tau_m > 0 else 1.0
         self._beta_target = 1.0 - math.exp(-self.dt / max(options.compensated_time_constant, 1e-6))
 
+    @property
+    def R_est(self) -> np.ndarray:
+        """The autopilot's attitude estimate R_wb (3, 3)."""
+        return self.estimator.R_wb
+
     # --- messages ---------------------------------------------------------------------------------------
     def _receive(self) -> None:
         for msg in self.endpoint.poll():
             item = decode(msg)
             if isinstance(item, AttitudeSetpoint):
                 prev = self.setpoint
+                if prev is not None and item.t <= prev.t:
+                    continue  # late or repeated: a newer setpoint is already in force
                 if prev is not None and self.options.angular_accel_feedforward:
                     dt = item.t - prev.t
-                    self.omega_dot_c = (item.omega_c - prev.omega_c) / dt if 1e-3 <= dt <= 0.05 else np.zeros(3)
+                    self.omega_dot_c = (item.omega_c - prev.omega_c) / dt if dt <= 0.05 else np.zeros(3)
                 self.setpoint = item
+                self.t_setpoint_rx = self.t
                 self._R_c = so3.quat_to_rot(item.q_wxyz)
-                if item.thrust_norm > 0.0:
-                    self.armed = True
+                self.armed = item.thrust_norm > 0.0  # thrust 0 stops the motors and disarms
             elif isinstance(item, ExternalPose):
-                self.external = item
-                self._R_ext = so3.quat_to_rot(item.q_wxyz)
-
-    # --- attitude estimator -----------------------------------------------------------------------------
-    def _estimate(self, gyro_b: np.ndarray, accel_b: np.ndarray) -> np.ndarray:
-        o = self.options
-        R = self.R_est
-        ext = self.external
-        if ext is not None and self.t - ext.t <= o.external_timeout_s:
-            E = R.T @ self._R_ext
-            e = 0.5 * np.array([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]])
-            k = o.k_external
-        else:
-            n = np.linalg.norm(accel_b)
-            # Accelerometer: specific force points along -gravity, i.e. -e3 in the world.
-            if 0.5 * 9.81 < n < 1.5 * 9.81:
-                # At rest the specific force is -g R^T e3: its negative is world "down" seen in the body.
-                down_meas = -accel_b / n
-                down_est = R.T @ np.array([0.0, 0.0, 1.0])
-                e = so3.cross(down_meas, down_est)
-            else:
-                e = np.zeros(3)
-            k = o.k_accel
-        self.b_gyro = self.b_gyro - o.k_bias * e * self.dt
-        omega = gyro_b - self.b_gyro
-        R = R @ so3.exp((omega + k * e) * self.dt)
-        self._n_est += 1
-        self.R_est = so3.orthonormalize(R) if self._n_est % 16 == 0 else R
-        return omega
+                self.estimator.fuse_external(item.t, so3.quat_to_rot(item.q_wxyz))
 
     # --- loop --------------------------------------------------------------------------------------------
-    def step(self, t: float, specific_force_b: np.ndarray, omega_b_true: np.ndarray) -> np.ndarray:
+    def step(self, t: float, specific_force_b: np.ndarray, omega_b_true: np.ndarray) -> list[float]:
         """One loop at time t [s] given the true specific force and body rate (for the IMU model).
         Returns the commanded motor forces (4) [N]."""
         self.t = t
         self._receive()
         imu = self.imu.measure(t, specific_force_b, omega_b_true)
-        omega = self._estimate(imu.gyro_b, imu.accel_b)
+        omega = self.estimator.propagate(t, imu.gyro_b, imu.accel_b)
         sp = self.setpoint
         if not self.armed or sp is None:
             self._f_model = [0.0] * 4
-            return np.zeros(4)
-        if t - sp.t > self.options.setpoint_timeout_s:
+            return [0.0] * 4
+        age = t - self.t_setpoint_rx
+        if age > self.options.setpoint_timeout_s:
             self.failsafe = True
             yaw = so3.euler_zyx(self.R_est)[2]
             R_c, omega_c, domega_c = so3.from_euler_zyx(0.0, 0.0, yaw), np.zeros(3), np.zeros(3)
@@ -134,10 +109,10 @@ class Autopilot:
         else:
             self.failsafe = False
             R_c, omega_c, domega_c = self._R_c, sp.omega_c, self.omega_dot_c
+            if self.options.propagate_setpoint and age > 0.0:
+                R_c = R_c @ so3.exp(omega_c * age)
+                omega_c = omega_c + domega_c * age
             thrust = sp.thrust_norm * self.params.thrust_max
-            if sp.thrust_norm <= 0.0:
-                self._f_model = [0.0] * 4
-                return np.zeros(4)
         M = self.attitude.moment(self.R_est, omega, R_c, omega_c, domega_c)
         f_des = self.mixer.mix(thrust, M)
         return self._compensate_lag(f_des)

@@ -11,10 +11,11 @@ import numpy as np
 import pybullet as pb
 
 from control import so3
-from control.mixer import allocation_matrix
 from control.params import GRAVITY, QuadrotorParams
 from sim import frames
 from sim.motors import Motors
+
+FRAME_HALF_HEIGHT = 0.04  # m: the body's centre sits this high above the floor when landed
 
 
 @dataclass
@@ -42,7 +43,7 @@ class Vehicle:
         self.client = client
         self.params = params
         self.dt = dt
-        half = [0.2, 0.2, 0.04]
+        half = [0.2, 0.2, FRAME_HALF_HEIGHT]
         col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=half, physicsClientId=client)
         vis = pb.createVisualShape(pb.GEOM_BOX, halfExtents=half, rgbaColor=[0.2, 0.2, 0.2, 1],
                                    physicsClientId=client)
@@ -53,7 +54,6 @@ class Vehicle:
         pb.changeDynamics(self.body, -1, linearDamping=0.0, angularDamping=0.0,
                           localInertiaDiagonal=[Jx, Jy, Jz], lateralFriction=0.8, restitution=0.0,
                           physicsClientId=client)
-        self.A = allocation_matrix(params.arm_length, params.yaw_coefficient)
         self.motors = Motors(params.motor_time_constant if motor_lag else 0.0, 0.0, params.motor_force_max, dt)
         self._drag = np.array(params.linear_drag)
         self._has_drag = bool(self._drag.any())

@@ -84,15 +84,19 @@ def test_rendered_camera_pipeline_is_deterministic_and_delivers_every_frame_afte
         frames = []
         f = LockstepFlight(mission, 2, room_builder=lambda c, s: build_room(c, "grasp_lab", s),
                            camera_factory=lambda c, room, s: RenderedSource("grasp_lab", s, CameraModel(), 11),
-                           on_frame=frames.append)
+                           on_frame=lambda frame, t: frames.append((frame, t)))
         try:
             result = f.run(duration=1.0)
         finally:
             f.close()
         return result, frames
 
-    (ra, fa), (rb, fb) = fly(), fly()
+    (ra, da), (rb, db) = fly(), fly()
+    fa, fb = [f for f, _ in da], [f for f, _ in db]
     assert [x.frame_index for x in fa] == list(range(len(fa))) and len(fa) >= 29
+    latency = CameraModel().latency_s
+    for frame, t_available in da:  # delivered at capture + latency, on the next 5 ms control step
+        assert frame.t_capture + latency - 1e-9 <= t_available < frame.t_capture + latency + 5e-3
     assert all(np.array_equal(x.gray, y.gray) for x, y in zip(fa, fb))
     assert np.array_equal(ra.log["p_w"], rb.log["p_w"])
     assert fa[0].gray.shape == (240, 320) and fa[0].gray.std() > 10  # a textured image, not a blank one

@@ -1,0 +1,88 @@
+"""The autopilot's attitude estimator: gyro integration with a complementary correction and gyro-bias estimate.
+
+The correction comes from the phone's pose estimate (ATT_POS_MOCAP) when it arrives, fused once per message
+against the estimate *at the pose's own time* (a short history is kept), or, without it, from the
+accelerometer's gravity direction (only near 1 g: in flight the specific force says little about attitude).
+"""
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from control import so3
+
+_E3 = np.array([0.0, 0.0, 1.0])
+
+
+@dataclass(frozen=True)
+class AttitudeEstimatorOptions:
+    k_external: float = 4.0
+    """Complementary-filter gain toward the external attitude [1/s]."""
+    k_accel: float = 0.3
+    """Gain toward gravity from the accelerometer when no external attitude arrives [1/s]."""
+    k_bias: float = 0.5
+    """Integral gain of the gyro-bias estimate [1/s^2]."""
+    external_timeout_s: float = 0.2
+    """Without an external pose for this long, fall back to the accelerometer [s]."""
+    history_s: float = 0.1
+    """How far back the estimate is kept to compare delayed poses with [s]."""
+
+
+def _rotation_error(R: np.ndarray, R_target: np.ndarray) -> np.ndarray:
+    """e (3,) with R_target ~ R exp(hat(e)) for small errors: 0.5 vee(R^T R_t - R_t^T R)."""
+    E = R.T @ R_target
+    return 0.5 * np.array([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]])
+
+
+class AttitudeEstimator:
+    """R_wb and the gyro bias from gyro samples at ``dt`` [s], corrected by external or gravity attitude."""
+
+    def __init__(self, options: AttitudeEstimatorOptions, dt: float, R0_wb: np.ndarray | None = None):
+        self.options = options
+        self.dt = dt
+        self.R_wb = np.eye(3) if R0_wb is None else np.array(R0_wb, float)
+        self.b_gyro = np.zeros(3)
+        self.t = 0.0
+        self.t_external = -math.inf
+        self._history: deque = deque(maxlen=max(2, int(options.history_s / dt) + 1))
+        self._n = 0
+
+    def propagate(self, t: float, gyro_b: np.ndarray, accel_b: np.ndarray) -> np.ndarray:
+        """Advance the estimate from t to t + dt [s] with the IMU sample taken at t; returns the bias-corrected
+        body rate (3,) [rad/s]."""
+        o = self.options
+        self.t = t
+        R = self.R_wb
+        if t - self.t_external > o.external_timeout_s:
+            n = math.sqrt(accel_b @ accel_b)
+            if 0.5 * 9.81 < n < 1.5 * 9.81:
+                # At rest the specific force is -g R^T e3: its negative is world "down" seen in the body.
+                e = so3.cross(-accel_b / n, R.T @ _E3)
+                self.b_gyro = self.b_gyro - o.k_bias * self.dt * e
+                R = R @ so3.exp(o.k_accel * self.dt * e)
+        omega = gyro_b - self.b_gyro
+        R = R @ so3.exp(omega * self.dt)
+        self._n += 1
+        self.R_wb = so3.orthonormalize(R) if self._n % 16 == 0 else R
+        self._history.append((t + self.dt, self.R_wb))
+        return omega
+
+    def fuse_external(self, t_meas: float, R_meas: np.ndarray) -> None:
+        """Fuse an attitude measured at t_meas [s] (it may be some milliseconds old): the error is taken
+        against the estimate of that time and applied, with the gain of the interval since the last one,
+        to the current estimate."""
+        o = self.options
+        R_then = self.R_wb
+        for t_h, R_h in reversed(self._history):
+            if t_h <= t_meas + 1e-9:
+                R_then = R_h
+                break
+        e = _rotation_error(R_then, R_meas)
+        interval = min(max(t_meas - self.t_external, self.dt), o.external_timeout_s)
+        gain = min(o.k_external * interval, 1.0)
+        self.R_wb = self.R_wb @ so3.exp(gain * e)
+        self.b_gyro = self.b_gyro - o.k_bias * interval * e
+        self.t_external = t_meas
