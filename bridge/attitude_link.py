@@ -49,10 +49,14 @@ def send_external_pose(ep: MavEndpoint, t: float, q_wxyz, p_w) -> bytes:
 
 
 def decode(msg) -> AttitudeSetpoint | ExternalPose | None:
-    """Turn a received message into a setpoint or pose; None for anything else or for invalid content
-    (non-finite numbers, a quaternion far from unit norm, thrust outside [0, 1])."""
+    """Turn a received message into a setpoint or pose; None for anything else, for a setpoint addressed to
+    another system/component, or for invalid content (non-finite numbers, a quaternion far from unit norm,
+    thrust outside [0, 1])."""
     kind = msg.get_type()
     if kind == "SET_ATTITUDE_TARGET":
+        if (msg.target_system, msg.target_component) not in ((AUTOPILOT_SYSTEM, AUTOPILOT_COMPONENT),
+                                                            (AUTOPILOT_SYSTEM, 0), (0, 0)):
+            return None  # addressed to another vehicle or component
         q = np.array(msg.q, dtype=float)
         w = np.array([msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate], dtype=float)
         if not (np.all(np.isfinite(q)) and np.all(np.isfinite(w)) and np.isfinite(msg.thrust)):

@@ -124,13 +124,16 @@ class PositionController:
 
         a_w: the vehicle's current acceleration [m/s^2] if known (for the feedback-derivative term)."""
         m, g = self.params.mass, GRAVITY
-        e_x = np.clip(p_w - d.p_w, -self.gains.max_position_error, self.gains.max_position_error)
+        e_max = self.gains.max_position_error
+        e_raw = p_w - d.p_w
+        e_x = np.clip(e_raw, -e_max, e_max)
         e_v = v_w - d.v_w
         a_fb = -(self.k_x * e_x + self.k_v * e_v) / m
         a_cmd = d.a_w + a_fb
         # Bound the tilt: tan(tilt) = |a_h| / (g - a_z); keep a minimum upward thrust.
-        a_cmd[2] = min(a_cmd[2], 0.7 * g)
-        a_cmd[2] = max(a_cmd[2], g - 0.95 * self.params.thrust_max / m)
+        a_z = a_cmd[2]
+        a_cmd[2] = min(max(a_z, g - 0.95 * self.params.thrust_max / m), 0.7 * g)
+        z_clamped = a_cmd[2] != a_z
         h = math.hypot(a_cmd[0], a_cmd[1])
         h_max = self._tan_tilt * (g - a_cmd[2])
         saturated = h > h_max
@@ -140,8 +143,12 @@ class PositionController:
         F = m * (a_cmd - g * E3)
         dF = m * d.j_w
         if self.gains.feedback_derivatives and not saturated:
+            # the derivative of the feedback force, where no clamp holds it constant
             e_a = (a_w - d.a_w) if a_w is not None else np.zeros(3)
-            dF = dF - (self.k_x * e_v + self.k_v * e_a)
+            dfb = self.k_x * np.where(np.abs(e_raw) < e_max, e_v, 0.0) + self.k_v * e_a
+            if z_clamped:
+                dfb[2] = 0.0
+            dF = dF - dfb
         ddF = m * d.s_w
         R_c, omega_c, domega_c = attitude_from_force(F, dF, ddF, d.yaw, d.yaw_rate, d.yaw_acc)
         thrust = float(-F @ R_wb[:, 2])

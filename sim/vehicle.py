@@ -86,11 +86,13 @@ class Vehicle:
         # Thrust along -b3 (FRD) is +z in the FLU body; FLU moment = D M.
         pb.applyExternalForce(self.body, -1, (0.0, 0.0, tau), (0.0, 0.0, 0.0), pb.LINK_FRAME, physicsClientId=c)
         pb.applyExternalTorque(self.body, -1, (M1, -M2, -M3), pb.LINK_FRAME, physicsClientId=c)
-        if self._has_drag:
-            s = self.state
-            drag_w = s.R_wb @ (-self._drag * (s.R_wb.T @ s.v_w))
-            pb.applyExternalForce(self.body, -1, frames.vec_w_to_p(drag_w).tolist(),
-                                  frames.vec_w_to_p(s.p_w).tolist(), pb.WORLD_FRAME, physicsClientId=c)
+        if self._has_drag:  # from the body's velocity now (not the last sampled state), at the centre of mass
+            lin, _ = pb.getBaseVelocity(self.body, physicsClientId=c)
+            _, q = pb.getBasePositionAndOrientation(self.body, physicsClientId=c)
+            R_pb = np.array(pb.getMatrixFromQuaternion(q)).reshape(3, 3)
+            drag_flu = -self._drag * (R_pb.T @ np.asarray(lin))  # D diag(c) D = diag(c): same in FLU and FRD
+            pb.applyExternalForce(self.body, -1, drag_flu.tolist(), (0.0, 0.0, 0.0), pb.LINK_FRAME,
+                                  physicsClientId=c)
         return f
 
     def after_step(self, read: bool = True) -> RigidBodyState:

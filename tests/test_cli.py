@@ -33,18 +33,9 @@ def test_bad_options_exit_nonzero_with_a_message_and_write_nothing(tmp_path, arg
 
 
 def test_unwritable_out_folder(tmp_path):
-    locked = tmp_path / "locked"
-    locked.mkdir()
-    os.chmod(locked, 0o500)
-    try:
-        if os.access(locked, os.W_OK):
-            pytest.skip("running as a user who can write anywhere (root): use a file in the path instead")
-    finally:
-        pass
-    r = run_cli("fly", "--camera", "landmarks", "--out", str(locked / "run"))
-    os.chmod(locked, 0o700)
-    assert r.returncode == 2 and "cannot write the output folder" in r.stderr
-    assert list(locked.iterdir()) == []
+    # /proc refuses new folders even to root, where a chmod-ed folder would not
+    r = run_cli("fly", "--camera", "landmarks", "--out", "/proc/phonepilot-test/run")
+    assert r.returncode == 2 and "cannot write the output folder" in r.stderr and "Traceback" not in r.stderr
 
 
 def test_out_folder_under_a_file_is_refused(tmp_path):
@@ -61,6 +52,25 @@ def test_existing_out_folder_is_not_overwritten(tmp_path):
     r = run_cli("fly", "--camera", "landmarks", "--out", str(out))
     assert r.returncode == 2 and "already exists" in r.stderr
     assert (out / "keep.txt").read_text() == "mine"
+
+
+@pytest.mark.parametrize("bad, words", [
+    ({"physics_hz": 200}, "multiple of the autopilot"),
+    ({"physics_hz": 1200}, "multiple of the autopilot"),
+    ({"physics_hz": "1000"}, "physics_hz must be a positive integer"),
+    ({"linear_drag": 5}, "linear_drag must be three"),
+    ({"linear_drag": [0.1, -1, 0]}, "linear_drag must be three"),
+    ({"motor_lag": "no"}, "motor_lag must be true or false"),
+    ({"seed": True}, "seed must be a non-negative integer"),
+    ({"speed": "2"}, "speed must be in"),
+])
+def test_bad_config_values_are_refused_before_flying(tmp_path, bad, words):
+    cfg = tmp_path / "c.json"
+    cfg.write_text(json.dumps({"experiment": "figure8", **bad}))
+    r = run_cli("fly", "--config", str(cfg), "--out", str(tmp_path / "sub" / "run"))
+    assert r.returncode == 2 and words in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["c.json"]  # not even the parent folder
 
 
 def test_bad_config_file_is_named(tmp_path):
@@ -100,21 +110,26 @@ def _tiny_flight(config, progress=None):
 
 
 def test_fly_then_report_end_to_end(tmp_path):
-    """A whole figure-8 at 2.3 m/s through the CLI; the run folder is complete and report rebuilds it."""
+    """A whole figure-8 at 2.3 m/s through the CLI; the run folder is complete, report rebuilds it, and its
+    config.json flies the same run again."""
     out = tmp_path / "run"
     r = run_cli("fly", "--speed", "2.3", "--camera", "landmarks", "--seed", "7", "--out", str(out),
-                "--rerun", str(tmp_path / "flight.rrd"))
+                "--rerun", str(out / "flight.rrd"))
     assert r.returncode == 0, r.stderr
-    for name in ("config.json", "metrics.json", "groundtruth.tum", "setpoint.tum", "flight.npz", "report.html"):
+    for name in ("config.json", "metrics.json", "groundtruth.tum", "setpoint.tum", "flight.npz", "report.html",
+                 "flight.rrd"):
         assert (out / name).is_file(), name
     m = json.loads((out / "metrics.json").read_text())
     assert m["status"] == "complete" and m["seed"] == 7 and m["speed"] == 2.3
     assert "pos RMSE" in r.stdout
-    assert (tmp_path / "flight.rrd").stat().st_size > 1000
+    assert (out / "flight.rrd").stat().st_size > 1000
+    assert oct((out / "metrics.json").stat().st_mode & 0o777) != "0o600"
     (out / "report.html").unlink()
     r2 = run_cli("report", str(out))
     assert r2.returncode == 0 and (out / "report.html").stat().st_size > 10000
-    # the written configuration reproduces the run
-    cfg = json.loads((out / "config.json").read_text())
-    assert cfg["seed"] == 7 and cfg["camera"] == "landmarks"
+    # the written configuration reproduces the run, number for number
+    r3 = run_cli("fly", "--config", str(out / "config.json"), "--out", str(tmp_path / "again"), "--quiet")
+    assert r3.returncode == 0, r3.stderr
+    m2 = json.loads((tmp_path / "again" / "metrics.json").read_text())
+    assert m2["tracking"] == m["tracking"] and m2["seed"] == 7
     assert not [p for p in tmp_path.iterdir() if ".partial-" in p.name]

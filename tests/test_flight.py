@@ -34,11 +34,42 @@ def test_a_flight_is_deterministic_given_its_seed():
 
 
 def test_each_sensor_has_its_own_generator():
-    """Vicon noise is not in the loop: changing it must leave the flight (driven by the IMUs) untouched."""
+    """Removing the camera (whose pixel noise draws from a generator) must leave every IMU's noise and so the
+    whole flight bit-identical; a shared generator would shift them all."""
     a = short_flight(seed=5)
-    b = short_flight(seed=5, vicon=ViconOptions(position_noise=5e-3))
-    assert np.array_equal(a.log["p_w"], b.log["p_w"])
-    assert not np.array_equal(a.log["vicon_p"], b.log["vicon_p"])
+    mission = build_mission(FlightConfig(experiment="figure8", speed=2.3))
+    f = LockstepFlight(mission, 5, room_builder=lambda c, s: build_room(c, "grasp_lab", s))
+    try:
+        b = f.run(duration=9.0)
+    finally:
+        f.close()
+    for k in ("p_w", "imu_accel_b", "imu_gyro_b", "vicon_p"):
+        assert np.array_equal(a.log[k], b.log[k]), k
+    assert a.stats["camera_frames"] > 200 and b.stats["camera_frames"] == 0
+
+
+def test_a_hard_touch_down_is_a_crash():
+    """A mission that cuts the motors at 1.5 m: the vehicle falls and hits the floor at about 5 m/s."""
+    mission = build_mission(FlightConfig(experiment="figure8", speed=2.3))
+
+    class CutAt:
+        duration = mission.duration
+
+        def phase_at(self, t):
+            return "done" if 9.0 < t < 20.0 else mission.phase_at(t)
+
+        def sample(self, t):
+            d = mission.sample(t)
+            if t < 9.0:
+                d.p_w = d.p_w + np.array([0.0, 0.0, -0.8 * min(max(t - 7.0, 0.0), 1.0)])
+            return d
+
+    f = LockstepFlight(CutAt(), 0, room_builder=lambda c, s: build_room(c, "grasp_lab", s))
+    try:
+        r = f.run(duration=12.0)
+    finally:
+        f.close()
+    assert r.crashed and "hit the floor" in r.crash_reason
 
 
 def fly_metrics(**kw):

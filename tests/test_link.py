@@ -46,3 +46,10 @@ def test_decode_rejects_nonsense_values():
         tx.send(msg)
     send_external_pose(tx, 0.0, [1, 0, 0, 0], [float("inf"), 0, 0])
     assert all(decode(m) is None for m in rx.poll())
+
+
+def test_setpoints_for_another_vehicle_are_ignored():
+    _, _, tx, rx = endpoints()
+    tx.send(tx.mav.set_attitude_target_encode(0, 7, 1, 0, [1, 0, 0, 0], 0.0, 0.0, 0.0, 0.5))
+    tx.send(tx.mav.set_attitude_target_encode(0, 1, 1, 0, [1, 0, 0, 0], 0.0, 0.0, 0.0, 0.5))
+    assert [decode(m) is None for m in rx.poll()] == [True, False]

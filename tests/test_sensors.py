@@ -17,8 +17,9 @@ def test_imu_white_noise_matches_density_and_turn_on_bias_is_constant_offset():
     gyr = np.array([s.gyro_b for s in S])
     assert np.allclose(acc.std(0), o.accel_noise_density * math.sqrt(o.rate_hz), rtol=0.03)
     assert np.allclose(gyr.std(0), o.gyro_noise_density * math.sqrt(o.rate_hz), rtol=0.03)
-    assert np.allclose(acc.mean(0) - f_b, imu.b_a, atol=5e-4)
-    assert np.allclose(gyr.mean(0) - w_b, imu.b_g, atol=5e-5)
+    # 4 sigma of the mean of 20000 samples
+    assert np.allclose(acc.mean(0) - f_b, imu.b_a, atol=4 * o.accel_noise_density * math.sqrt(o.rate_hz / 20000))
+    assert np.allclose(gyr.mean(0) - w_b, imu.b_g, atol=4 * o.gyro_noise_density * math.sqrt(o.rate_hz / 20000))
 
 
 def test_bias_random_walk_grows_like_sqrt_time():
