@@ -82,6 +82,8 @@ class LockstepFlight:
             raise ValueError(f"physics_hz ({physics_hz}) must be a whole multiple of the autopilot rate "
                              f"({autopilot_options.rate_hz}) and of control_hz ({control_hz})")
         self.ap_every, self.ctrl_every = int(ap_ratio), int(ctrl_ratio)
+        if not motor_lag:  # ideal motors: the firmware has no lag to invert
+            autopilot_options = replace(autopilot_options, motor_lag_compensation=False)
         self.physics_hz = physics_hz
         self.mission = mission
         self.params = params
