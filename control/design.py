@@ -181,10 +181,12 @@ def _position_law(params: QuadrotorParams, opt: ModelOptions, x, d, k):
     a_w = _acceleration(params, R, v, T)
     kx, kv = k[0:3], k[3:6]
     c = opt.max_position_error
-    e_x = ca.fmin(ca.fmax(p - d[0:3], -c), c)
+    e_raw = p - d[0:3]
+    e_x = ca.fmin(ca.fmax(e_raw, -c), c)
     e_v = v - d[3:6]
     a = d[6:9] - (kx * e_x + kv * e_v) / m
-    az = ca.fmax(ca.fmin(a[2], 0.7 * g), g - 0.95 * params.thrust_max / m)
+    az = ca.fmin(ca.fmax(a[2], g - 0.95 * params.thrust_max / m), 0.7 * g)
+    z_free = a[2] == az  # the vertical clamp is not holding the demand
     h = ca.sqrt(a[0] ** 2 + a[1] ** 2)
     h_max = math.tan(opt.max_tilt) * (g - az)
     sat = h > h_max
@@ -194,8 +196,12 @@ def _position_law(params: QuadrotorParams, opt: ModelOptions, x, d, k):
     dF = m * d[9:12]
     if opt.feedback_derivatives:
         e_a = a_w - d[6:9]
-        dF = dF - ca.if_else(sat, ca.DM.zeros(3), kx * e_v + kv * e_a)
-    R_c, w_c, dw_c = _attitude_from_force(F, dF, m * d[12:15], d[15], d[16], d[17])
+        dfb = kx * ca.if_else(ca.fabs(e_raw) < c, e_v, 0.0) + kv * e_a
+        dfb = ca.vertcat(dfb[0], dfb[1], ca.if_else(z_free, dfb[2], 0.0))
+        dF = dF - ca.if_else(sat, ca.DM.zeros(3), dfb)
+    ddF = m * d[12:15]
+    zmask = ca.vertcat(1.0, 1.0, ca.if_else(z_free, 1.0, 0.0))
+    R_c, w_c, dw_c = _attitude_from_force(F, dF * zmask, ddF * zmask, d[15], d[16], d[17])
     thrust = ca.fmax(-ca.dot(F, R[:, 2]), 0.0)
     return R_c, w_c, dw_c, thrust, a
 

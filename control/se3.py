@@ -150,6 +150,8 @@ class PositionController:
                 dfb[2] = 0.0
             dF = dF - dfb
         ddF = m * d.s_w
+        if z_clamped:  # the vertical demand is held at its bound: it does not change
+            dF[2] = ddF[2] = 0.0
         R_c, omega_c, domega_c = attitude_from_force(F, dF, ddF, d.yaw, d.yaw_rate, d.yaw_acc)
         thrust = float(-F @ R_wb[:, 2])
         return AttitudeCommand(R_c, omega_c, domega_c, max(thrust, 0.0), a_cmd)

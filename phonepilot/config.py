@@ -12,7 +12,8 @@ CAMERAS = ("render", "landmarks")
 ROOM_OF = {"step": "grasp_lab", "figure8": "grasp_lab", "ces": "ces_stage"}
 MAX_SPEED = 3.0
 AUTOPILOT_HZ = 500  # the simulated autopilot's loop rate; physics_hz must be a multiple of it
-# Keys a run's config.json carries beside the options (ignored when the file is read back).
+# Keys a run's config.json records beside the options; they are not options and are ignored when the file is
+# read back (editing "vehicle" there changes nothing: the vehicle follows from the options).
 RUN_METADATA_KEYS = ("room", "schema_version", "vehicle", "mission", "run")
 
 
@@ -71,6 +72,9 @@ class FlightConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
                 raise ConfigError(f"{name} must be a positive integer [Hz], got {v!r}")
+        if not 50 <= self.control_hz <= 1000:
+            raise ConfigError(f"control_hz must be in [50, 1000] Hz (setpoints carry millisecond stamps), "
+                              f"got {self.control_hz}")
         if self.physics_hz % AUTOPILOT_HZ or self.physics_hz % self.control_hz:
             raise ConfigError(f"physics_hz ({self.physics_hz}) must be a multiple of the autopilot's "
                               f"{AUTOPILOT_HZ} Hz and of control_hz ({self.control_hz})")
@@ -88,6 +92,10 @@ class FlightConfig:
         if unknown:
             raise ConfigError(f"unknown option(s) {sorted(unknown)}; known: {sorted(known)}")
         kw = {k: v for k, v in d.items() if k in known}
+        for name in ("physics_hz", "control_hz"):  # 1000.0 in a hand-written file means 1000
+            v = kw.get(name)
+            if isinstance(v, float) and v.is_integer():
+                kw[name] = int(v)
         if "linear_drag" in kw:
             drag = kw["linear_drag"]
             kw["linear_drag"] = tuple(drag) if isinstance(drag, (list, tuple)) else drag

@@ -18,7 +18,7 @@ from evaluation.report import format_summary_table, write_report
 from evaluation.trajectory import PoseTrajectory, write_tum
 from phonepilot.config import FlightConfig
 from phonepilot.experiments import build_mission
-from phonepilot.run_folder import staged_folder
+from phonepilot.run_folder import OutputError, check_can_create, staged_folder
 from phonepilot.runner import PHASES, LockstepFlight
 from phonepilot.seeds import sensor_rng
 from sim.camera import CameraModel
@@ -110,25 +110,53 @@ def write_run_folder(out: Path, config: FlightConfig, mission, result, images, r
         np.savez_compressed(tmp / "flight.npz", phase_names=np.array(PHASES), **L)
         atomic_write_text(tmp / "metrics.json", json.dumps(metrics, indent=2, default=_json_default) + "\n")
         write_report(tmp)
-        if rerun_path is not None:
-            from evaluation.rerun_log import RerunCamera, write_rerun
-            inside = _inside(rerun_path, out)
-            if inside is not None:  # e.g. --rerun RUN/flight.rrd: part of the run folder
-                rerun_path = tmp / inside
-                rerun_path.parent.mkdir(parents=True, exist_ok=True)
-            cam = RerunCamera(model.width, model.height, model.fx, model.fy, model.cx, model.cy, model.T_bc,
-                              tuple(images))
-            flight = {"t": L["t"], "p_w": L["p_w"], "q_wxyz": L["q_wxyz"], "p_d": L["p_d"]}
-            write_rerun(rerun_path, flight, room.boxes if room is not None else (), cam)
+        inside = _inside(rerun_path, out) if rerun_path is not None else None
+        if inside is not None:  # e.g. --rerun RUN/flight.rrd: part of the run folder
+            _write_recording(tmp / inside, L, images, room, model)
+    if rerun_path is not None and inside is None:
+        rerun_path = Path(rerun_path)
+        try:
+            rerun_path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise OutputError(f"run folder {out} is complete, but the rerun recording {rerun_path} cannot be "
+                              f"written: {e.strerror or e}") from None
+        _write_recording(rerun_path, L, images, room, model)
     return metrics
 
 
-def _inside(path: Path, folder: Path) -> Path | None:
-    """path relative to folder if it lies inside it, else None."""
+RUN_FOLDER_FILES = ("config.json", "metrics.json", "groundtruth.tum", "truth.tum", "setpoint.tum",
+                    "flight.npz", "report.html")
+
+
+def _write_recording(path: Path, L: dict, images, room, model) -> None:
+    from evaluation.rerun_log import RerunCamera, write_rerun
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cam = RerunCamera(model.width, model.height, model.fx, model.fy, model.cx, model.cy, model.T_bc, tuple(images))
+    flight = {"t": L["t"], "p_w": L["p_w"], "q_wxyz": L["q_wxyz"], "p_d": L["p_d"]}
     try:
-        return Path(path).absolute().relative_to(Path(folder).absolute())
+        write_rerun(path, flight, room.boxes if room is not None else (), cam)
+    except RuntimeError as e:  # rerun reports I/O failures as RuntimeError
+        raise OutputError(f"cannot write the rerun recording {path}: {e}") from None
+
+
+def _inside(path: Path, folder: Path) -> Path | None:
+    """path relative to folder if it lies inside it (symlinks and .. resolved), else None."""
+    try:
+        return Path(path).resolve().relative_to(Path(folder).resolve())
     except ValueError:
         return None
+
+
+def check_rerun_path(rerun_path: Path, out: Path) -> None:
+    """Before the flight: the recording must be a new .rrd file, inside the run folder or outside it."""
+    if Path(rerun_path).suffix != ".rrd":
+        raise OutputError(f"--rerun wants a .rrd file name, got {rerun_path}")
+    inside = _inside(rerun_path, out)
+    if inside is None:
+        check_can_create(Path(rerun_path), "rerun recording")
+    elif str(inside) in ("", ".") or str(inside) in RUN_FOLDER_FILES:
+        raise OutputError(f"--rerun {rerun_path} would overwrite the run folder or one of its files; "
+                          f"choose another name, e.g. {Path(out) / 'flight.rrd'}")
 
 
 def _version() -> str:
@@ -158,10 +186,9 @@ def print_progress(t: float, T: float) -> None:
 
 
 def fly(config: FlightConfig, out: Path, rerun_path: Path | None = None, quiet: bool = False) -> dict:
-    from phonepilot.run_folder import check_can_create
     check_can_create(out)
-    if rerun_path is not None and _inside(rerun_path, out) is None:
-        check_can_create(rerun_path, "rerun recording")
+    if rerun_path is not None:
+        check_rerun_path(rerun_path, out)
     t0 = time.perf_counter()
     mission, result, images, room, model = run_flight(config, None if quiet else print_progress)
     if not quiet and sys.stderr.isatty():

@@ -130,6 +130,7 @@ class LockstepFlight:
         log = FlightLog()
         veh, ap, phone, cam = self.vehicle, self.autopilot, self.phone, self.camera
         ctrl_every, ap_every, dt = self.ctrl_every, self.ap_every, self.dt
+        check_every = max(1, round(0.02 / dt))
         next_frame, frame_idx, n_frames = 0.0, 0, 0
         state = veh.state
         # Each IMU sample integrates the acceleration over its own interval: keep v at its previous sample.
@@ -137,6 +138,16 @@ class LockstepFlight:
         self._v_before_contact = 0.0
         for k in range(n_steps):
             t = k * dt
+            if cam is not None:
+                if t >= next_frame - 1e-9:
+                    cam.capture(frame_idx, t, state.R_wb, state.p_w)
+                    frame_idx += 1
+                    next_frame = frame_idx / cam.rate_hz
+                if k % ctrl_every == 0:  # frames reach the phone before its control step at t
+                    for frame in cam.deliver(t):
+                        n_frames += 1
+                        if self.on_frame is not None:
+                            self.on_frame(frame, t)
             if k % ctrl_every == 0:
                 a_phone = (state.v_w - v_phone) / (ctrl_every * dt)
                 v_phone = state.v_w
@@ -145,25 +156,15 @@ class LockstepFlight:
                 self._log(log, t, state, a_phone, d, cmd, phase)
                 if progress is not None and k % (ctrl_every * 200) == 0:
                     progress(t, T)
-            if cam is not None:
-                if t >= next_frame - 1e-9:
-                    cam.capture(frame_idx, t, state.R_wb, state.p_w)
-                    frame_idx += 1
-                    next_frame = frame_idx / cam.rate_hz
-                if k % ctrl_every == 0:
-                    for frame in cam.deliver(t):
-                        n_frames += 1
-                        if self.on_frame is not None:
-                            self.on_frame(frame, t)
             if k % ap_every == 0:
                 a_ap = (state.v_w - v_ap) / (ap_every * dt)
                 v_ap = state.v_w
                 f_b = state.R_wb.T @ (a_ap - GRAVITY_W)
                 veh.command_motors(ap.step(t, f_b, state.omega_b))
             k1 = k + 1  # read the state back only if someone samples it at the next step
-            state = veh.step(k1 % ap_every == 0 or k1 % ctrl_every == 0 or k1 % 20 == 0
+            state = veh.step(k1 % ap_every == 0 or k1 % ctrl_every == 0 or k1 % check_every == 0
                              or (cam is not None and k1 * dt >= next_frame - 1e-9))
-            if k1 % 20 == 0:  # on a freshly read state
+            if k1 % check_every == 0:  # every 20 ms, on a freshly read state
                 crashed, reason = self._crash_check(state)
                 if crashed:
                     return log, True, reason, n_frames

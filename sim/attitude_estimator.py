@@ -46,7 +46,8 @@ class AttitudeEstimator:
         self.R_wb = np.eye(3) if R0_wb is None else np.array(R0_wb, float)
         self.b_gyro = np.zeros(3)
         self.t = 0.0
-        self.t_external = -math.inf
+        self.t_external = -math.inf  # when the last external pose arrived, on our clock [s]
+        self._t_meas_last = -math.inf  # its timestamp, on the sender's clock [s]
         self._history: deque = deque(maxlen=max(2, int(options.history_s / dt) + 1))
         self._n = 0
 
@@ -70,19 +71,32 @@ class AttitudeEstimator:
         self._history.append((t + self.dt, self.R_wb))
         return omega
 
-    def fuse_external(self, t_meas: float, R_meas: np.ndarray) -> None:
-        """Fuse an attitude measured at t_meas [s] (it may be some milliseconds old): the error is taken
-        against the estimate of that time and applied, with the gain of the interval since the last one,
-        to the current estimate."""
+    def fuse_external(self, t_meas: float, R_meas: np.ndarray, t_rx: float) -> bool:
+        """Fuse an attitude measured at t_meas [s] on the sender's clock, received at t_rx on ours.
+
+        The error is taken against our estimate of t_meas (the pose may be milliseconds old) and applied, as
+        a world-frame correction with the gain of the interval since the last pose, to the estimate and to
+        the history after t_meas (so a later pose is not corrected twice). A pose older than the last one
+        fused, or older than the history, is dropped (returns False)."""
         o = self.options
-        R_then = self.R_wb
-        for t_h, R_h in reversed(self._history):
-            if t_h <= t_meas + 1e-9:
-                R_then = R_h
+        if t_meas <= self._t_meas_last:
+            return False
+        R_then, i_then = None, -1
+        for i in range(len(self._history) - 1, -1, -1):
+            if self._history[i][0] <= t_meas + 1e-9:
+                R_then, i_then = self._history[i][1], i
                 break
+        if R_then is None:
+            return False
         e = _rotation_error(R_then, R_meas)
-        interval = min(max(t_meas - self.t_external, self.dt), o.external_timeout_s)
+        interval = min(max(t_rx - self.t_external, self.dt), o.external_timeout_s)
         gain = min(o.k_external * interval, 1.0)
-        self.R_wb = self.R_wb @ so3.exp(gain * e)
+        C = R_then @ so3.exp(gain * e) @ R_then.T  # the body-frame correction of that time, in the world
+        self.R_wb = C @ self.R_wb
+        for i in range(i_then, len(self._history)):
+            t_h, R_h = self._history[i]
+            self._history[i] = (t_h, C @ R_h)
         self.b_gyro = self.b_gyro - o.k_bias * interval * e
-        self.t_external = t_meas
+        self.t_external = t_rx
+        self._t_meas_last = t_meas
+        return True

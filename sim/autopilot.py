@@ -37,6 +37,13 @@ class AutopilotOptions:
     """Differentiate the received body rates to feed dOmega_c forward (SET_ATTITUDE_TARGET has no field)."""
     propagate_setpoint: bool = True
     """Between setpoints, advance R_c with Omega_c and Omega_c with dOmega_c instead of holding them."""
+    propagation_horizon_s: float = 0.02
+    """Propagate a setpoint at most this long after it arrived, then hold it [s]."""
+    disarm_after_zero_thrust_s: float = 0.25
+    """Zero-thrust setpoints received over this long disarm (motors off); a shorter run of them idles the
+    motors and stays armed, so one bad packet in flight cannot switch the failsafe off [s]."""
+    sender_reset_s: float = 1.0
+    """A setpoint stamped this much older than the newest one means the sender restarted: accept it [s]."""
 
 
 class Autopilot:
@@ -59,6 +66,7 @@ class Autopilot:
         self._R_c = np.eye(3)
         self.armed = False
         self.failsafe = False
+        self._t_zero_thrust: float | None = None  # since when the setpoints ask for zero thrust
         self.t = 0.0
         self._f_model = [0.0] * 4
         tau_m = params.motor_time_constant
@@ -75,18 +83,29 @@ class Autopilot:
         for msg in self.endpoint.poll():
             item = decode(msg)
             if isinstance(item, AttitudeSetpoint):
-                prev = self.setpoint
-                if prev is not None and item.t <= prev.t:
-                    continue  # late or repeated: a newer setpoint is already in force
-                if prev is not None and self.options.angular_accel_feedforward:
-                    dt = item.t - prev.t
-                    self.omega_dot_c = (item.omega_c - prev.omega_c) / dt if dt <= 0.05 else np.zeros(3)
-                self.setpoint = item
-                self.t_setpoint_rx = self.t
-                self._R_c = so3.quat_to_rot(item.q_wxyz)
-                self.armed = item.thrust_norm > 0.0  # thrust 0 stops the motors and disarms
+                self._accept_setpoint(item)
             elif isinstance(item, ExternalPose):
-                self.estimator.fuse_external(item.t, so3.quat_to_rot(item.q_wxyz))
+                self.estimator.fuse_external(item.t, so3.quat_to_rot(item.q_wxyz), self.t)
+
+    def _accept_setpoint(self, item: AttitudeSetpoint) -> None:
+        o = self.options
+        prev = self.setpoint
+        if prev is not None and prev.t - o.sender_reset_s < item.t <= prev.t:
+            return  # late or repeated: a newer setpoint is already in force
+        if prev is not None and o.angular_accel_feedforward and 0.0 < item.t - prev.t <= 0.05:
+            self.omega_dot_c = (item.omega_c - prev.omega_c) / (item.t - prev.t)
+        else:
+            self.omega_dot_c = np.zeros(3)
+        self.setpoint = item
+        self.t_setpoint_rx = self.t
+        self._R_c = so3.quat_to_rot(item.q_wxyz)
+        if item.thrust_norm > 0.0:
+            self.armed = True
+            self._t_zero_thrust = None
+        elif self._t_zero_thrust is None:
+            self._t_zero_thrust = self.t
+        elif self.t - self._t_zero_thrust >= self.options.disarm_after_zero_thrust_s:
+            self.armed = False  # zero thrust asked for, packet after packet, long enough: landed, stop
 
     # --- loop --------------------------------------------------------------------------------------------
     def step(self, t: float, specific_force_b: np.ndarray, omega_b_true: np.ndarray) -> list[float]:
@@ -110,8 +129,9 @@ class Autopilot:
             self.failsafe = False
             R_c, omega_c, domega_c = self._R_c, sp.omega_c, self.omega_dot_c
             if self.options.propagate_setpoint and age > 0.0:
-                R_c = R_c @ so3.exp(omega_c * age)
-                omega_c = omega_c + domega_c * age
+                h = min(age, self.options.propagation_horizon_s)
+                R_c = R_c @ so3.exp((omega_c + 0.5 * domega_c * h) * h)
+                omega_c = omega_c + domega_c * h
             thrust = sp.thrust_norm * self.params.thrust_max
         M = self.attitude.moment(self.R_est, omega, R_c, omega_c, domega_c)
         f_des = self.mixer.mix(thrust, M)

@@ -38,8 +38,10 @@ def test_motors_stay_off_until_a_positive_thrust_arrives_and_stop_on_zero():
     assert run(ap, 0.0, 0.5) == [0.0] * 4
     f = run(ap, 0.5, 1.0, phone, 0.5)
     assert ap.armed and sum(f) > 0.4 * P.thrust_max
-    f = run(ap, 1.0, 1.2, phone, 0.0)
-    assert not ap.armed and f == [0.0] * 4
+    f = run(ap, 1.0, 1.1, phone, 0.0)
+    assert ap.armed and max(f) <= P.motor_force_min + 1e-9  # a short zero-thrust demand idles the motors
+    f = run(ap, 1.1, 1.4, phone, 0.0)
+    assert not ap.armed and f == [0.0] * 4  # held for 0.25 s: disarmed
 
 
 def test_link_loss_in_flight_gives_the_failsafe_but_not_after_landing():
@@ -49,9 +51,36 @@ def test_link_loss_in_flight_gives_the_failsafe_but_not_after_landing():
     assert ap.failsafe and ap.armed
     ap2, phone2 = make()
     run(ap2, 0.0, 0.5, phone2, 0.5)
-    run(ap2, 0.5, 0.6, phone2, 0.0)  # landed: thrust 0
-    f = run(ap2, 0.6, 2.0)  # then the link goes quiet
+    run(ap2, 0.5, 0.9, phone2, 0.0)  # landed: thrust 0 for 0.4 s disarms
+    f = run(ap2, 0.9, 2.0)  # then the link goes quiet
     assert not ap2.failsafe and f == [0.0] * 4
+
+
+def test_one_zero_thrust_packet_in_flight_then_silence_still_gets_the_failsafe():
+    ap, phone = make()
+    run(ap, 0.0, 0.5, phone, 0.5)
+    send_attitude_target(phone, 0.5, [1, 0, 0, 0], [0, 0, 0], 0.0)
+    f = run(ap, 0.5, 1.3)
+    assert ap.armed and ap.failsafe and sum(f) > 0.5 * P.weight
+
+
+def test_a_restarted_sender_is_accepted():
+    ap, phone = make()
+    run(ap, 0.0, 3.0, phone, 0.5)
+    send_attitude_target(phone, 0.01, [1, 0, 0, 0], [0, 0, 0], 0.3)  # its clock restarted
+    ap.step(3.0, HOVER_F, np.zeros(3))
+    assert math.isclose(ap.setpoint.thrust_norm, 0.3, rel_tol=1e-6)
+
+
+def test_old_or_out_of_order_poses_are_dropped():
+    est = AttitudeEstimator(AttitudeEstimatorOptions(), 2e-3)
+    for k in range(100):
+        est.propagate(k * 2e-3, np.zeros(3), HOVER_F)
+    off = so3.exp(np.array([0.0, 0.0, 0.3]))
+    assert est.fuse_external(0.19, np.eye(3), 0.2)
+    assert not est.fuse_external(0.18, off, 0.2)  # older than the last one fused
+    assert not est.fuse_external(0.05, off, 0.2)  # older than the history
+    assert so3.angle_between(est.R_wb, np.eye(3)) < 1e-9
 
 
 def test_a_late_or_repeated_setpoint_does_not_replace_a_newer_one():
@@ -75,5 +104,5 @@ def test_a_delayed_pose_is_compared_with_the_estimate_of_its_time():
         R = R @ so3.exp(w * dt)
         truth[round(t + dt, 6)] = R
     t_now = 200 * dt
-    est.fuse_external(t_now - 0.020, truth[round(t_now - 0.020, 6)])
+    assert est.fuse_external(t_now - 0.020, truth[round(t_now - 0.020, 6)], t_now)
     assert so3.angle_between(est.R_wb, truth[round(t_now, 6)]) < 1e-6

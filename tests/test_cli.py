@@ -133,3 +133,20 @@ def test_fly_then_report_end_to_end(tmp_path):
     m2 = json.loads((tmp_path / "again" / "metrics.json").read_text())
     assert m2["tracking"] == m["tracking"] and m2["seed"] == 7
     assert not [p for p in tmp_path.iterdir() if ".partial-" in p.name]
+
+
+@pytest.mark.parametrize("rerun, words", [("run/config.json", "wants a .rrd"), ("run", "wants a .rrd"),
+                                          ("run/../run/metrics.rrd/..", "wants a .rrd")])
+def test_rerun_paths_that_would_clobber_the_run_are_refused_before_flying(tmp_path, rerun, words):
+    r = run_cli("fly", "--camera", "landmarks", "--out", str(tmp_path / "run"), "--rerun", str(tmp_path / rerun))
+    assert r.returncode == 2 and words in r.stderr
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_rerun_into_a_new_folder_beside_the_run(tmp_path, monkeypatch):
+    import phonepilot.fly as fly
+    monkeypatch.setattr(fly, "run_flight", _tiny_flight)
+    out, rrd = tmp_path / "run", tmp_path / "recordings" / "new" / "flight.rrd"
+    code = cli.main(["fly", "--camera", "landmarks", "--out", str(out), "--rerun", str(rrd), "--quiet"])
+    assert code == 3  # the tiny flight is incomplete, but both outputs are written
+    assert (out / "metrics.json").is_file() and rrd.stat().st_size > 100
