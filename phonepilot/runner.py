@@ -134,7 +134,7 @@ class LockstepFlight:
         next_frame, frame_idx, n_frames = 0.0, 0, 0
         state = veh.state
         # Each IMU sample integrates the acceleration over its own interval: keep v at its previous sample.
-        v_ap, v_phone = state.v_w, state.v_w
+        v_ap, v_phone, R_phone = state.v_w, state.v_w, state.R_wb
         self._v_before_contact = 0.0
         for k in range(n_steps):
             t = k * dt
@@ -149,11 +149,16 @@ class LockstepFlight:
                         if self.on_frame is not None:
                             self.on_frame(frame, t)
             if k % ctrl_every == 0:
-                a_phone = (state.v_w - v_phone) / (ctrl_every * dt)
-                v_phone = state.v_w
+                # the phone IMU's sample: mean acceleration and mean rate (the rotation increment) over
+                # its interval, as a preintegrating consumer expects
+                T_imu = ctrl_every * dt
+                a_phone = (state.v_w - v_phone) / T_imu
+                w_phone = so3.log(R_phone.T @ state.R_wb) / T_imu if k else state.omega_b
+                R_mid = R_phone @ so3.exp(0.5 * T_imu * w_phone)  # the body frame in mid-interval
+                v_phone, R_phone = state.v_w, state.R_wb
                 est = StateEstimate(t, state.p_w, state.v_w, state.R_wb, state.a_w)
                 d, cmd, phase = phone.step(est)
-                self._log(log, t, state, a_phone, d, cmd, phase)
+                self._log(log, t, state, R_mid.T @ (a_phone - GRAVITY_W), w_phone, d, cmd, phase)
                 if progress is not None and k % (ctrl_every * 200) == 0:
                     progress(t, T)
             if k % ap_every == 0:
@@ -170,9 +175,9 @@ class LockstepFlight:
                     return log, True, reason, n_frames
         return log, False, "", n_frames
 
-    def _log(self, log: FlightLog, t: float, state, a_w: np.ndarray, d, cmd, phase: str) -> None:
-        """One 200 Hz row; the phone IMU sample uses the mean acceleration a_w over its 5 ms interval."""
-        imu = self.phone_imu.measure(t, state.R_wb.T @ (a_w - GRAVITY_W), state.omega_b)
+    def _log(self, log: FlightLog, t: float, state, f_b: np.ndarray, w_b: np.ndarray, d, cmd, phase: str) -> None:
+        """One 200 Hz row; the phone IMU samples the specific force f_b and rate w_b, means over its 5 ms."""
+        imu = self.phone_imu.measure(t, f_b, w_b)
         R_d = cmd.R_c if cmd is not None else so3.from_euler_zyx(0.0, 0.0, d.yaw)
         log.append(t=t, p_w=state.p_w, v_w=state.v_w, R_wb=state.R_wb, omega_b=state.omega_b, p_d=d.p_w,
                    v_d=d.v_w, a_d=d.a_w, yaw_d=d.yaw, R_d=R_d, phase=PHASES.index(phase),
