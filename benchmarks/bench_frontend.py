@@ -1,0 +1,99 @@
+"""Front-end speed per 320 x 240 frame on a rendered ~100-frame sequence (rendering is done first, not timed).
+
+Prints JSON: per mode (5-point without a rotation prior, gyro-aided 2-point with the true rotation as the prior) the
+median and p99 of wall-clock and process-CPU milliseconds per frame (median over 3 runs), the mean track count, and
+the true-geometry epipolar error of the accepted tracks, for grasp_lab and ces_stage.
+Run: cd /work/main && /work/venv/bin/python benchmarks/bench_frontend.py [--frames 100]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pybullet as p
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from control.so3 import from_euler_zyx  # noqa: E402
+from estimator.frontend import CameraIntrinsics, Frontend, epipolar_distance  # noqa: E402
+from sim.camera import CameraModel, RenderedCamera, RenderOptions  # noqa: E402
+from sim.world import build_room  # noqa: E402
+
+MODEL = CameraModel()
+DT = 1.0 / 30.0
+
+
+def camera_pose(t: float) -> tuple[np.ndarray, np.ndarray]:
+    """A smooth flight-like motion [s] -> (R_wc, p_wc): a slow circle with yaw and roll oscillations."""
+    R_wb = from_euler_zyx(0.08 * np.sin(2.0 * t), 0.05 * np.cos(1.3 * t), 0.5 * np.sin(0.9 * t))
+    p_wb = np.array([0.5 * np.sin(0.6 * t), 0.6 * np.sin(1.2 * t), -1.0 - 0.3 * np.sin(0.5 * t)])
+    return MODEL.camera_pose(R_wb, p_wb)
+
+
+def render(room: str, n: int) -> list[np.ndarray]:
+    cid = p.connect(p.DIRECT)
+    try:
+        build_room(cid, room)
+        cam = RenderedCamera(cid, MODEL, RenderOptions(), seed=0)
+        return [cam.render(*camera_pose(k * DT))[0] for k in range(n)]
+    finally:
+        p.disconnect(cid)
+
+
+def run(images: list[np.ndarray], gyro: bool) -> dict:
+    m = MODEL
+    fe = Frontend(CameraIntrinsics(m.fx, m.fy, m.cx, m.cy, m.width, m.height, m.k1, m.k2, m.p1, m.p2))
+    wall, cpu, counts, errs = [], [], [], []
+    prev = None
+    for k, img in enumerate(images):
+        R_wc, p_wc = camera_pose(k * DT)
+        R_rel = None
+        if k:
+            R0, p0 = camera_pose((k - 1) * DT)
+            R_rel = R_wc.T @ R0
+        t0, c0 = time.perf_counter(), time.process_time()
+        f = fe.process(k * DT, img, R_rel if gyro else None)
+        wall.append((time.perf_counter() - t0) * 1e3)
+        cpu.append((time.process_time() - c0) * 1e3)
+        counts.append(len(f))
+        if prev is not None:
+            _, i0, i1 = np.intersect1d(prev.track_ids, f.track_ids, return_indices=True)
+            errs.append(epipolar_distance(prev.xy[i0], f.xy[i1], R_rel, R_wc.T @ (p0 - p_wc)))
+        prev = f
+    e = np.concatenate(errs) if errs else np.zeros(0)
+    return dict(wall=wall, cpu=cpu, tracks_mean=float(np.mean(counts)), tracks_min=int(np.min(counts[1:])),
+                epipolar_median=float(np.median(e)) if len(e) else None,
+                epipolar_max=float(e.max()) if len(e) else None, n_track_pairs=int(len(e)))
+
+
+def summary(runs: list[dict]) -> dict:
+    out = {}
+    for key in ("wall", "cpu"):
+        out[f"{key}_ms_median"] = float(np.median([np.median(r[key]) for r in runs]))
+        out[f"{key}_ms_p99"] = float(np.median([np.percentile(r[key], 99) for r in runs]))
+    last = runs[-1]
+    out.update({k: last[k] for k in ("tracks_mean", "tracks_min", "epipolar_median", "epipolar_max",
+                                      "n_track_pairs")})
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--frames", type=int, default=100)
+    ap.add_argument("--repeats", type=int, default=3)
+    args = ap.parse_args()
+    result = {"frames": args.frames, "image": [MODEL.width, MODEL.height], "target_median_ms": 6.0}
+    for room in ("grasp_lab", "ces_stage"):
+        images = render(room, args.frames)
+        for gyro in (False, True):
+            runs = [run(images, gyro) for _ in range(args.repeats)]
+            result[f"{room}/{'gyro-2pt' if gyro else '5pt'}"] = summary(runs)
+    print(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()
