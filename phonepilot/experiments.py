@@ -8,7 +8,7 @@ from control.planner import MissionOptions
 from phonepilot.config import ConfigError, FlightConfig
 from sim.vehicle import FRAME_HALF_HEIGHT
 
-GROUND_Z = -FRAME_HALF_HEIGHT - 1e-3  # NED z of the body's centre resting on the floor
+GROUND_Z = -FRAME_HALF_HEIGHT  # NED z of the body's centre resting on the floor
 
 
 def build_mission(config: FlightConfig):

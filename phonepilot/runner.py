@@ -30,7 +30,7 @@ class FlightLog:
 
     rows: dict = field(default_factory=lambda: {k: [] for k in (
         "t", "p_w", "v_w", "R_wb", "omega_b", "p_d", "v_d", "a_d", "yaw_d", "R_d", "phase", "thrust",
-        "motor_f", "imu_accel_b", "imu_gyro_b")})
+        "motor_f", "imu_accel_b", "imu_gyro_b", "imu_b_a", "imu_b_g")})
 
     def append(self, **kw) -> None:
         for k, v in kw.items():
@@ -94,7 +94,7 @@ class LockstepFlight:
         try:
             self.room = room_builder(self.client, seed) if room_builder else None
             d0 = mission.sample(0.0)
-            p0 = np.array([d0.p_w[0], d0.p_w[1], -FRAME_HALF_HEIGHT - 1e-3]) if p0_w is None else np.asarray(
+            p0 = np.array([d0.p_w[0], d0.p_w[1], -FRAME_HALF_HEIGHT]) if p0_w is None else np.asarray(
                 p0_w, float)
             self.vehicle = Vehicle(self.client, params, p0, d0.yaw, self.dt, motor_lag)
             link_phone, link_ap = pipe_pair()
@@ -182,7 +182,8 @@ class LockstepFlight:
         log.append(t=t, p_w=state.p_w, v_w=state.v_w, R_wb=state.R_wb, omega_b=state.omega_b, p_d=d.p_w,
                    v_d=d.v_w, a_d=d.a_w, yaw_d=d.yaw, R_d=R_d, phase=PHASES.index(phase),
                    thrust=cmd.thrust if cmd is not None else 0.0, motor_f=self.vehicle.motors.f,
-                   imu_accel_b=imu.accel_b, imu_gyro_b=imu.gyro_b)
+                   imu_accel_b=imu.accel_b, imu_gyro_b=imu.gyro_b, imu_b_a=self.phone_imu.b_a.copy(),
+                   imu_b_g=self.phone_imu.b_g.copy())
 
     def _crash_check(self, s) -> tuple[bool, str]:
         """Called every 20 ms on a fresh state. A touch-down counts as a crash when the vertical speed 20 ms
