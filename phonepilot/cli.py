@@ -32,6 +32,8 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--config", type=Path, help="take every option from this JSON file (a run's config.json)")
     f.add_argument("--out", type=Path, help="run folder to create (default runs/<experiment>-...)")
     f.add_argument("--rerun", type=Path, metavar="FILE.rrd", help="also write a rerun recording")
+    f.add_argument("--export-dataset", type=Path, metavar="DIR",
+                   help="also write the flight as an EuRoC ASL folder (images, IMU, ground truth, calibration)")
     f.add_argument("--quiet", action="store_true", help="no progress or summary")
 
     r = sub.add_parser("report", help="rebuild report.html from a run folder")
@@ -67,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
             from phonepilot.fly import fly
             config = config_from_args(args)
             out = args.out if args.out is not None else _default_out(config)
-            metrics = fly(config, out, args.rerun, quiet=args.quiet)
+            metrics = fly(config, out, args.rerun, quiet=args.quiet, export_dir=args.export_dataset)
             return 0 if metrics["completed"] else 3
         if args.command == "report":
             from evaluation.report import write_report

@@ -39,8 +39,10 @@ def _camera_factory(config: FlightConfig, model: CameraModel):
     return make
 
 
-def run_flight(config: FlightConfig, progress: Callable[[float, float], None] | None = None):
-    """Fly the configured mission in lockstep. Returns (mission, result, images kept for the recording)."""
+def run_flight(config: FlightConfig, progress: Callable[[float, float], None] | None = None,
+               recorder: Callable | None = None):
+    """Fly the configured mission in lockstep. Returns (mission, result, images kept for the recording, room,
+    camera model). recorder(frame, t_available), if given, sees every camera frame too."""
     config.validate()
     mission = build_mission(config)
     model = CameraModel()
@@ -51,6 +53,8 @@ def run_flight(config: FlightConfig, progress: Callable[[float, float], None] | 
         gray = getattr(frame, "gray", None)
         if gray is not None and frame.frame_index % RERUN_IMAGE_EVERY == 0:
             images.append((frame.t_capture, np.repeat(gray[:, :, None], 3, axis=2)))
+        if recorder is not None:
+            recorder(frame, t_available)
 
     flight = LockstepFlight(
         mission, config.seed, params=params,
@@ -185,16 +189,31 @@ def print_progress(t: float, T: float) -> None:
         sys.stderr.write(f"  flying: {t:5.1f} / {T:5.1f} s sim\n")
 
 
-def fly(config: FlightConfig, out: Path, rerun_path: Path | None = None, quiet: bool = False) -> dict:
+def fly(config: FlightConfig, out: Path, rerun_path: Path | None = None, quiet: bool = False,
+        export_dir: Path | None = None) -> dict:
+    """Fly, write the run folder, and optionally a rerun recording and an EuRoC export of the flight."""
     check_can_create(out)
     if rerun_path is not None:
         check_rerun_path(rerun_path, out)
+    recorder = None
+    if export_dir is not None:
+        if config.camera != "render":
+            raise OutputError("--export-dataset needs the rendered camera's images: add --camera render")
+        check_can_create(Path(export_dir), "dataset folder")
+        from phonepilot.export_dataset import FrameRecorder
+        recorder = FrameRecorder()
     t0 = time.perf_counter()
-    mission, result, images, room, model = run_flight(config, None if quiet else print_progress)
+    mission, result, images, room, model = run_flight(config, None if quiet else print_progress, recorder)
     if not quiet and sys.stderr.isatty():
         sys.stderr.write("\n")
     metrics = write_run_folder(out, config, mission, result, images, room, model, rerun_path)
+    if export_dir is not None:
+        from phonepilot.export_dataset import export_euroc
+        from sim.imu import ImuOptions
+        export_euroc(export_dir, result.log, recorder.images, model, ImuOptions())
     if not quiet:
         print(format_summary_table(metrics))
         print(f"run folder: {out}  ({time.perf_counter() - t0:.1f} s)")
+        if export_dir is not None:
+            print(f"EuRoC dataset: {export_dir}  ({len(recorder.images)} images)")
     return metrics

@@ -150,3 +150,10 @@ def test_rerun_into_a_new_folder_beside_the_run(tmp_path, monkeypatch):
     code = cli.main(["fly", "--camera", "landmarks", "--out", str(out), "--rerun", str(rrd), "--quiet"])
     assert code == 3  # the tiny flight is incomplete, but both outputs are written
     assert (out / "metrics.json").is_file() and rrd.stat().st_size > 100
+
+
+def test_export_dataset_needs_the_rendered_camera(tmp_path):
+    r = run_cli("fly", "--camera", "landmarks", "--out", str(tmp_path / "run"),
+                "--export-dataset", str(tmp_path / "ds"))
+    assert r.returncode == 2 and "needs the rendered camera" in r.stderr
+    assert list(tmp_path.iterdir()) == []

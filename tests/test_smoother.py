@@ -1,0 +1,176 @@
+"""The sliding-window VIO smoother on lockstep-simulator data (fast landmark camera): exactness with ideal
+sensors, accuracy with the default sensor models, bad input, and the guarded update."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from control import so3
+from estimator.smoother import Smoother, SmootherError, SmootherOptions
+from estimator.types import FeatureFrame, ImuSample, NavEstimate
+from phonepilot.config import FlightConfig
+from phonepilot.experiments import build_mission
+from phonepilot.runner import LockstepFlight
+from sim.camera import CameraModel
+from sim.camera_sources import LandmarkSource
+from sim.imu import ImuOptions
+from sim.landmarks import LandmarkCameraOptions
+from sim.world import build_room
+
+
+def fly(ideal: bool, duration: float, seed: int = 0, speed: float = 0.9) -> dict:
+    """Fly the figure-8 in lockstep; return the 200 Hz log and the camera frames as FeatureFrames."""
+    model = CameraModel()
+    cam_opts = LandmarkCameraOptions(noise_sigma_px=0.0) if ideal else LandmarkCameraOptions()
+    obs = []
+    flight = LockstepFlight(build_mission(FlightConfig(experiment="figure8", speed=speed)), seed,
+                            room_builder=lambda c, s: build_room(c, "grasp_lab", s),
+                            camera_factory=lambda c, room, s: LandmarkSource(room, model, s, cam_opts),
+                            phone_imu=ImuOptions.ideal() if ideal else ImuOptions(),
+                            on_frame=lambda frame, t_available: obs.append(frame))
+    try:
+        log = flight.run(duration=duration).log
+    finally:
+        flight.close()
+    frames = [FeatureFrame(o.t_capture, o.track_ids, o.uv, model.pixels_to_normalised(o.uv)) for o in obs]
+    imu = [ImuSample(float(t), a, g) for t, a, g in zip(log["t"], log["imu_accel_b"], log["imu_gyro_b"])]
+    return {"log": log, "frames": frames, "imu": imu}
+
+
+def truth(log: dict, t: float) -> NavEstimate:
+    """The true state at t (linear interpolation of the 200 Hz log; rotation of the nearest sample)."""
+    k = int(np.argmin(np.abs(log["t"] - t)))
+    p = np.array([np.interp(t, log["t"], log["p_w"][:, a]) for a in range(3)])
+    v = np.array([np.interp(t, log["t"], log["v_w"][:, a]) for a in range(3)])
+    return NavEstimate(t, so3.quat_to_rot(log["q_wxyz"][k]), p, v)
+
+
+def run(data: dict, t_start: float, t_end: float, options: SmootherOptions = SmootherOptions(),
+        smoother: Smoother | None = None):
+    """Initialise at the truth at the IMU sample nearest t_start, feed IMU up to each frame's time + 20 ms
+    (the camera latency) then the frame. Returns (smoother, [(estimate, truth)])."""
+    log, imu = data["log"], data["imu"]
+    k0 = int(round(t_start * 200))
+    sm = smoother or Smoother(options)
+    for s in imu[:k0 + 1]:
+        sm.add_imu(s)
+    sm.initialize(truth(log, float(log["t"][k0])))
+    ki, out = k0 + 1, []
+    for fr in data["frames"]:
+        if fr.t <= log["t"][k0] or fr.t > t_end:
+            continue
+        while ki < len(imu) and imu[ki].t <= fr.t + 0.02:
+            sm.add_imu(imu[ki])
+            ki += 1
+        out.append((sm.add_frame(fr), truth(log, fr.t)))
+    return sm, out
+
+
+def position_rmse(out) -> np.ndarray:
+    e = np.array([est.p_w - tru.p_w for est, tru in out])
+    return np.sqrt(np.mean(e ** 2, axis=0))
+
+
+@pytest.fixture(scope="module")
+def ideal():
+    return fly(True, 28.0)
+
+
+@pytest.fixture(scope="module")
+def noisy():
+    return fly(False, 28.0)
+
+
+def test_ideal_sensors_follow_the_truth_to_millimetres(ideal):
+    """Ideal IMU, noise-free pixels, initialised at the truth in hover at 8 s: 20 s of figure-8 (0.9 m/s)
+    within 5 mm at every frame (3.3 mm max measured)."""
+    sm, out = run(ideal, 8.0, 28.0)
+    err = np.array([np.linalg.norm(e.p_w - t.p_w) for e, t in out])
+    ang = np.array([so3.angle_between(e.R_wb, t.R_wb) for e, t in out])
+    assert len(out) > 550 and sm.health["resets"] == 0
+    assert err.max() < 5e-3, err.max()
+    assert np.degrees(ang.max()) < 0.1, np.degrees(ang.max())
+    assert sm.health["landmarks_alive"] > 10
+    e, _ = out[-1]
+    assert e.cov is not None and e.cov.shape == (9, 9)
+    assert np.all(np.linalg.eigvalsh(0.5 * (e.cov + e.cov.T)) > 0)
+
+
+def test_default_sensors_position_rmse(noisy):
+    """Default phone IMU and 0.5 px pixel noise, from the ground (2.9 s, just before take-off) through the
+    take-off, hover and 18 s of the figure-8 (to 28 s, through a stretch at 14-16 s where the view holds only
+    6-15 landmarks); the RMSE against the truth without alignment."""
+    sm, out = run(noisy, 2.9, 28.0)
+    rmse = position_rmse(out)
+    print("position RMSE [m] (x, y, z):", rmse)
+    assert np.all(np.isfinite(rmse))
+    assert np.all(rmse < RMSE_BOUND_M), rmse
+    assert sm.health["resets"] == 0
+
+
+RMSE_BOUND_M = 0.02  # the issue's per-axis target; measured 5.3, 8.0, 11.7 mm (seed 0)
+
+
+def _estimate_equal(a: NavEstimate, b: NavEstimate) -> bool:
+    return a.t == b.t and np.array_equal(a.p_w, b.p_w) and np.array_equal(a.R_wb, b.R_wb) and np.array_equal(
+        a.v_w, b.v_w)
+
+
+def test_out_of_order_input_is_rejected_and_changes_nothing(ideal):
+    """Duplicated / older IMU samples and frames, NaNs: ValueError, and the estimates afterwards equal those of
+    a smoother that never saw the bad input."""
+    clean, out_clean = run(ideal, 8.0, 9.0)
+    sm, _ = run(ideal, 8.0, 8.5)
+    imu, frames = ideal["imu"], [f for f in ideal["frames"] if 8.5 < f.t <= 9.0]
+    ki = next(k for k, s in enumerate(imu) if s.t > sm.t_imu)  # run() fed IMU to the last frame + 20 ms
+    last_imu = imu[ki - 1]
+    with pytest.raises(SmootherError, match="not after"):
+        sm.add_imu(last_imu)
+    with pytest.raises(SmootherError, match="not after"):
+        sm.add_imu(imu[10])
+    with pytest.raises(ValueError, match="non-finite"):
+        sm.add_imu(ImuSample(last_imu.t + 0.005, np.array([np.nan, 0.0, 0.0]), np.zeros(3)))
+    old_frame = [f for f in ideal["frames"] if f.t <= 8.5][-1]
+    with pytest.raises(SmootherError, match="not after"):
+        sm.add_frame(old_frame)
+    bad = FeatureFrame(frames[0].t, frames[0].track_ids, frames[0].uv, frames[0].xy.copy())
+    bad.xy[0, 0] = np.nan
+    with pytest.raises(SmootherError, match="finite"):
+        sm.add_frame(bad)
+    # continue with the good data: identical to the clean run
+    outs = []
+    for fr in frames:
+        while imu[ki].t <= fr.t + 0.02:
+            sm.add_imu(imu[ki])
+            ki += 1
+        outs.append(sm.add_frame(fr))
+    assert all(_estimate_equal(a, b) for a, (b, _) in zip(outs, out_clean[-len(outs):]))
+
+
+def test_guarded_update_resets_and_keeps_estimating(ideal, monkeypatch):
+    """A GTSAM failure inside an update (injected once): the smoother resets from its last good state, counts
+    the reset and keeps producing estimates that stay close to the truth."""
+    sm = Smoother()
+    calls = {"n": 0}
+    real = Smoother._update
+
+    def flaky(self, g, vals, stamps):
+        calls["n"] += 1
+        if calls["n"] == 40:
+            raise RuntimeError("Indeterminate linear system detected (injected)")
+        real(self, g, vals, stamps)
+
+    monkeypatch.setattr(Smoother, "_update", flaky)
+    sm, out = run(ideal, 8.0, 14.0, smoother=sm)
+    assert sm.health["resets"] == 1 and "injected" in sm.health["last_error"]
+    assert all(e is not None for e, _ in out)
+    err = np.array([np.linalg.norm(e.p_w - t.p_w) for e, t in out])
+    assert err[-30:].max() < 0.02, err[-30:].max()
+    assert sm.health["landmarks_alive"] > 5  # the map rebuilt after the reset
+
+
+def test_frames_before_initialisation_give_none(ideal):
+    sm = Smoother()
+    for s in ideal["imu"][:10]:
+        sm.add_imu(s)
+    assert sm.add_frame(ideal["frames"][1]) is None
