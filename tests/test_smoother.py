@@ -88,12 +88,14 @@ def test_ideal_sensors_follow_the_truth_to_millimetres(ideal):
     err = np.array([np.linalg.norm(e.p_w - t.p_w) for e, t in out])
     ang = np.array([so3.angle_between(e.R_wb, t.R_wb) for e, t in out])
     assert len(out) > 550 and sm.health["resets"] == 0
+    print("ideal: max position error [m]", err.max())
     assert err.max() < 5e-3, err.max()
     assert np.degrees(ang.max()) < 0.1, np.degrees(ang.max())
     assert sm.health["landmarks_alive"] > 10
-    e, _ = out[-1]
-    assert e.cov is not None and e.cov.shape == (9, 9)
-    assert np.all(np.linalg.eigvalsh(0.5 * (e.cov + e.cov.T)) > 0)
+    with_cov = [e for e, _ in out if e.cov is not None]  # keyframes carry the covariance, predictions not
+    assert len(with_cov) == sm.health["keyframes"]
+    e = with_cov[-1]
+    assert e.cov.shape == (9, 9) and np.all(np.linalg.eigvalsh(0.5 * (e.cov + e.cov.T)) > 0)
 
 
 def test_default_sensors_position_rmse(noisy):
@@ -106,6 +108,18 @@ def test_default_sensors_position_rmse(noisy):
     assert np.all(np.isfinite(rmse))
     assert np.all(rmse < RMSE_BOUND_M), rmse
     assert sm.health["resets"] == 0
+
+
+def test_one_second_camera_blackout_rides_on_the_imu(noisy):
+    """No frames in (20, 21] s of the figure-8: the smoother bridges the gap on the IMU and re-joins
+    (measured: 8 mm error at the end of the gap, 15 mm max after it, no reset)."""
+    data = dict(noisy, frames=[f for f in noisy["frames"] if not 20.0 < f.t <= 21.0])
+    sm, out = run(data, 2.9, 28.0)
+    err = np.array([np.linalg.norm(e.p_w - t.p_w) for e, t in out])
+    after = np.array([t.t > 21.0 for _, t in out])
+    assert sm.health["resets"] == 0
+    assert err[after].max() < 0.04, err[after].max()
+    assert np.all(position_rmse(out) < RMSE_BOUND_M)
 
 
 RMSE_BOUND_M = 0.02  # the issue's per-axis target; measured 5.3, 8.0, 11.7 mm (seed 0)
@@ -156,7 +170,7 @@ def test_guarded_update_resets_and_keeps_estimating(ideal, monkeypatch):
 
     def flaky(self, g, vals, stamps):
         calls["n"] += 1
-        if calls["n"] == 40:
+        if calls["n"] == 20:  # keyframe 20 (about 11.3 s, the figure-8 has started)
             raise RuntimeError("Indeterminate linear system detected (injected)")
         real(self, g, vals, stamps)
 

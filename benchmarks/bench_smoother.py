@@ -1,0 +1,79 @@
+"""The VIO smoother: ms per keyframe update (covariance included) and per camera frame, on a lockstep
+figure-8 (0.9 m/s by default, default phone IMU, 0.5 px landmark camera), from the ground at 2.9 s to 28 s. Prints JSON.
+
+Run: python benchmarks/bench_smoother.py [--keyframe-every K]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+
+from estimator.smoother import Smoother, SmootherOptions  # noqa: E402
+from estimator.smoother_smart import SmartSmoother  # noqa: E402
+from test_smoother import fly, position_rmse, truth  # noqa: E402
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--keyframe-every", type=int, default=SmootherOptions().keyframe_every)
+    ap.add_argument("--window-s", type=float, default=SmootherOptions().window_s)
+    ap.add_argument("--no-covariance", action="store_true")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--smart", action="store_true", help="smart projection factors instead of landmarks")
+    ap.add_argument("--speed", type=float, default=0.9, help="figure-8 peak speed [m/s]")
+    args = ap.parse_args()
+    data = fly(False, 28.0, seed=args.seed, speed=args.speed)
+    log, imu = data["log"], data["imu"]
+    opts = replace(SmootherOptions(), keyframe_every=args.keyframe_every, window_s=args.window_s,
+                   covariance=not args.no_covariance)
+    sm = SmartSmoother(opts) if args.smart else Smoother(opts)
+    k0 = int(round(2.9 * 200))
+    for s in imu[:k0 + 1]:
+        sm.add_imu(s)
+    sm.initialize(truth(log, float(log["t"][k0])))
+    ki, kf_ms, frame_ms, out = k0 + 1, [], [], []
+    cpu0 = time.process_time()
+    for fr in data["frames"]:
+        if fr.t <= log["t"][k0]:
+            continue
+        while ki < len(imu) and imu[ki].t <= fr.t + 0.02:
+            sm.add_imu(imu[ki])
+            ki += 1
+        n_kf = sm.health["keyframes"] + sm.health["resets"]
+        c0 = time.process_time()
+        est = sm.add_frame(fr)
+        dt = 1e3 * (time.process_time() - c0)
+        frame_ms.append(dt)
+        if sm.health["keyframes"] + sm.health["resets"] > n_kf:
+            kf_ms.append(dt)
+        out.append((est, truth(log, fr.t)))
+    cpu = time.process_time() - cpu0
+    rmse = position_rmse(out)
+    nees = []  # position NEES at the keyframes; the Pose3 position block is in the body frame: rotate it
+    for est, tru in out:
+        if est.cov is not None:
+            S_w = est.R_wb @ est.cov[3:6, 3:6] @ est.R_wb.T
+            e = est.p_w - tru.p_w
+            nees.append(float(e @ np.linalg.solve(S_w, e)))
+    print(json.dumps({
+        "vision": "smart" if args.smart else "landmarks", "seed": args.seed, "speed_mps": args.speed, "keyframe_every": opts.keyframe_every, "window_s": opts.window_s,
+        "backend_keyframe_ms": {"median": float(np.median(kf_ms)), "p99": float(np.percentile(kf_ms, 99))},
+        "backend_ms_per_frame_mean": float(np.mean(frame_ms)),
+        "keyframes": len(kf_ms), "frames": len(frame_ms), "cpu_s": cpu,
+        "position_rmse_m": dict(zip("xyz", rmse.round(4).tolist())),
+        "resets": sm.health["resets"], "covariance": opts.covariance,
+        "nees_position_mean": float(np.mean(nees)) if nees else None,
+    }, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,317 @@
+"""Sliding-window visual-inertial smoother: GTSAM IncrementalFixedLagSmoother (iSAM2) over keyframes.
+
+Graph per keyframe i: pose X(i) (body in the NED world), velocity V(i) (world), IMU bias B(i); a
+CombinedImuFactor (preintegration with bias evolution) between consecutive keyframes; explicit landmarks L(id)
+(one per persistent track id, world point) with Huber-robust GenericProjectionFactorCal3_S2 factors on
+normalised undistorted coordinates (K = identity, body_P_sensor = T_bc).
+
+Why explicit landmarks and not smart factors (both measured; estimator/smoother_smart.py has the numbers):
+explicit landmarks held 6-9 mm RMSE where the smart-factor variant reset and diverged; a landmark is a key of its
+own, so it stays in the smoother while it is observed, long after the keyframes that first saw it have been
+marginalised (the bounded-drift requirement of issue 3); and fixed-lag marginalisation of explicit points avoids
+the known smart-factor assertions (gtsam #1976, #1638). A track becomes a landmark once two of its observations inside the window see
+it with at least ``min_parallax_deg`` of rotation-compensated parallax (DLT triangulation, reprojection check).
+
+Sample convention: an IMU sample stamped t_k holds the mean specific force and rate over (t_{k-1}, t_k]; the
+preintegration between keyframes takes the overlapping part of every sample's interval.
+"""
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+
+import gtsam
+import numpy as np
+
+from estimator.smoother_landmarks import Track, parallax_deg, reprojection_ok, triangulate
+from estimator.smoother_options import PriorSigmas, SmootherError, SmootherOptions
+from estimator.types import FeatureFrame, ImuSample, NavEstimate
+
+__all__ = ["Smoother", "SmootherOptions", "PriorSigmas", "SmootherError"]
+
+X = lambda i: gtsam.symbol("x", i)  # noqa: E731  pose key of keyframe i
+V = lambda i: gtsam.symbol("v", i)  # noqa: E731  velocity key
+B = lambda i: gtsam.symbol("b", i)  # noqa: E731  bias key
+L = lambda j: gtsam.symbol("l", j)  # noqa: E731  landmark key of track id j
+
+class Smoother:
+    """Feed :meth:`add_imu` with every IMU sample and :meth:`add_frame` with every camera frame (after
+    :meth:`initialize`). Estimates are NavEstimate at the frame times: keyframes carry the smoother's state
+    and its 9x9 covariance, the frames between keyframes the IMU prediction from the last keyframe (cov None).
+
+    ``health`` (read it after each frame): tracks_used (landmark observations in the last keyframe),
+    landmarks_alive (landmarks in the smoother observed within the window), resets (guarded-update restarts),
+    last_update_ms (wall time of the last keyframe update, covariance included), keyframes, imu_extrapolated
+    (frames that ran ahead of the IMU, last sample held), covariance_failures, last_error (the GTSAM message of
+    the last reset).
+    """
+
+    def __init__(self, options: SmootherOptions = SmootherOptions()):
+        o = options
+        T_bc = np.asarray(o.T_bc, float)
+        if T_bc.shape != (4, 4) or not np.all(np.isfinite(T_bc)):
+            raise SmootherError(f"T_bc must be a finite 4x4 matrix, got shape {T_bc.shape}")
+        if o.keyframe_every < 1 or o.window_s <= 0:
+            raise SmootherError(f"keyframe_every must be >= 1 and window_s > 0, got {o.keyframe_every}, {o.window_s}")
+        self.options = o
+        self._body_P_cam = gtsam.Pose3(T_bc)
+        self._K = gtsam.Cal3_S2(1.0, 1.0, 0.0, 0.0, 0.0)
+        p = gtsam.PreintegrationCombinedParams.MakeSharedD(o.gravity)
+        p.setAccelerometerCovariance(np.eye(3) * o.accel_noise_density ** 2)
+        p.setGyroscopeCovariance(np.eye(3) * o.gyro_noise_density ** 2)
+        p.setIntegrationCovariance(np.eye(3) * o.integration_sigma ** 2)
+        p.setBiasAccCovariance(np.eye(3) * o.accel_bias_walk ** 2)
+        p.setBiasOmegaCovariance(np.eye(3) * o.gyro_bias_walk ** 2)
+        self._pim_params = p
+        self._pix_noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(o.huber_k),
+                                                         gtsam.noiseModel.Isotropic.Sigma(2, o.pixel_sigma))
+        self._imu: deque[ImuSample] = deque()
+        self.t_imu = -math.inf
+        self._smoother: gtsam.IncrementalFixedLagSmoother | None = None
+        self._tracks: dict[int, Track] = {}
+        self._lm_t: dict[int, float] = {}
+        self._kf_t: dict[int, float] = {}  # keyframe index -> time, inside the window
+        self._kf_pose: dict[int, gtsam.Pose3] = {}  # current estimates of the window's body poses
+        self._i = -1  # newest keyframe index
+        self._last: NavEstimate | None = None  # newest keyframe estimate (the last good state)
+        self._n_frames = 0
+        self.t_frame = -math.inf
+        self.health = {"tracks_used": 0, "landmarks_alive": 0, "resets": 0, "last_update_ms": 0.0,
+                       "keyframes": 0, "imu_extrapolated": 0, "covariance_failures": 0,
+                       "last_error": ""}
+
+    # ------------------------------------------------------------------------------------------------ input
+    @property
+    def initialized(self) -> bool:
+        return self._smoother is not None
+
+    def add_imu(self, s: ImuSample) -> None:
+        """Buffer one IMU sample (t strictly after the previous one, finite values)."""
+        a, g = np.asarray(s.accel_b, float), np.asarray(s.gyro_b, float)
+        if a.shape != (3,) or g.shape != (3,):
+            raise SmootherError(f"IMU sample at t = {s.t}: accel_b and gyro_b must have shape (3,)")
+        if not (math.isfinite(s.t) and np.all(np.isfinite(a)) and np.all(np.isfinite(g))):
+            raise SmootherError(f"IMU sample at t = {s.t} has non-finite values")
+        if s.t <= self.t_imu:
+            raise SmootherError(f"IMU sample at t = {s.t} s is not after the previous one ({self.t_imu} s)")
+        self._imu.append(ImuSample(float(s.t), a, g))
+        self.t_imu = float(s.t)
+        t_keep = (self._last.t if self._last is not None else self.t_imu) - 1.0
+        while len(self._imu) > 2 and self._imu[1].t < t_keep:
+            self._imu.popleft()
+
+    def initialize(self, est: NavEstimate, cov_sigmas: PriorSigmas | None = None) -> None:
+        """Start (or restart) from the state est (e.g. the pad's known pose, zero velocity, zero bias) with a
+        prior of the given sigmas (default ``options.prior``). Keyframe 0 is at est.t."""
+        for name in ("R_wb", "p_w", "v_w", "b_a", "b_g"):
+            if not np.all(np.isfinite(getattr(est, name))):
+                raise SmootherError(f"initial state: {name} is not finite")
+        if not math.isfinite(est.t):
+            raise SmootherError("initial state: t is not finite")
+        self._start(est, cov_sigmas or self.options.prior, 0)
+
+    def _start(self, est: NavEstimate, sig: PriorSigmas, i: int) -> None:
+        o = self.options
+        self._smoother = gtsam.IncrementalFixedLagSmoother(o.window_s, self._isam_params())
+        pose = gtsam.Pose3(gtsam.Rot3(np.asarray(est.R_wb, float)), np.asarray(est.p_w, float))
+        bias = gtsam.imuBias.ConstantBias(np.asarray(est.b_a, float), np.asarray(est.b_g, float))
+        g = gtsam.NonlinearFactorGraph()
+        g.add(gtsam.PriorFactorPose3(X(i), pose, gtsam.noiseModel.Diagonal.Sigmas(
+            np.r_[[sig.rotation] * 3, [sig.position] * 3])))
+        g.add(gtsam.PriorFactorVector(V(i), np.asarray(est.v_w, float), gtsam.noiseModel.Isotropic.Sigma(3, sig.velocity)))
+        g.add(gtsam.PriorFactorConstantBias(B(i), bias, gtsam.noiseModel.Diagonal.Sigmas(
+            np.r_[[sig.accel_bias] * 3, [sig.gyro_bias] * 3])))
+        vals = gtsam.Values()
+        vals.insert(X(i), pose)
+        vals.insert(V(i), np.asarray(est.v_w, float))
+        vals.insert(B(i), bias)
+        self._smoother.update(g, vals, {X(i): est.t, V(i): est.t, B(i): est.t})
+        self._tracks = {}
+        self._lm_t = {}  # landmark (track id) -> its newest timestamp in the smoother [s]
+        self._kf_t = {i: float(est.t)}
+        self._kf_pose = {i: pose}
+        self._i = i
+        self._last = NavEstimate(float(est.t), pose.rotation().matrix(), pose.translation(),
+                                 np.asarray(est.v_w, float).copy(), bias.accelerometer(), bias.gyroscope())
+        self.t_frame = max(self.t_frame, float(est.t)) if i else float(est.t)
+
+    def _isam_params(self) -> gtsam.ISAM2Params:
+        ip = gtsam.ISAM2Params()
+        ip.setRelinearizeThreshold(self.options.relinearize_threshold)
+        ip.relinearizeSkip = 1
+        return ip
+
+    # ------------------------------------------------------------------------------------------- frames
+    def add_frame(self, frame: FeatureFrame) -> NavEstimate | None:
+        """Take one camera frame (t after the previous frame and the initial state; finite xy); return the
+        estimate at frame.t, or None before :meth:`initialize`."""
+        ids = np.asarray(frame.track_ids)
+        xy = np.asarray(frame.xy, float)
+        if not math.isfinite(frame.t):
+            raise SmootherError(f"frame t = {frame.t} is not finite")
+        if xy.shape != (len(ids), 2) or not np.all(np.isfinite(xy)):
+            raise SmootherError(f"frame at t = {frame.t}: xy must be finite with shape ({len(ids)}, 2)")
+        if len(np.unique(ids)) != len(ids):
+            raise SmootherError(f"frame at t = {frame.t}: duplicated track ids")
+        if not self.initialized:
+            return None
+        if frame.t <= self.t_frame:
+            raise SmootherError(f"frame at t = {frame.t} s is not after the previous one ({self.t_frame} s)")
+        if frame.t > self.t_imu + self.options.max_imu_extrapolation_s:
+            raise SmootherError(f"frame at t = {frame.t} s is ahead of the IMU ({self.t_imu} s)")
+        self.t_frame = float(frame.t)
+        self._n_frames += 1
+        pim = self._preintegrate(self._last.t, frame.t)
+        if (self._n_frames - 1) % self.options.keyframe_every:
+            return self._predict(pim, frame.t)
+        return self._keyframe(frame.t, ids, xy, pim)
+
+    def _preintegrate(self, t0: float, t1: float) -> gtsam.PreintegratedCombinedMeasurements:
+        """Preintegrate the IMU over (t0, t1] from the last estimate's bias (the last sample is held past the
+        newest one)."""
+        pim = gtsam.PreintegratedCombinedMeasurements(self._pim_params, gtsam.imuBias.ConstantBias(
+            self._last.b_a, self._last.b_g))
+        t_prev, reached = -math.inf, t0
+        last = None
+        for s in self._imu:
+            a, b = max(t_prev, t0), min(s.t, t1)
+            if b > a and s.t > t0:
+                pim.integrateMeasurement(s.accel_b, s.gyro_b, b - a)
+                reached = b
+            t_prev, last = s.t, s
+            if s.t >= t1:
+                break
+        if reached < t1 - 1e-12 and last is not None:
+            pim.integrateMeasurement(last.accel_b, last.gyro_b, t1 - reached)
+            self.health["imu_extrapolated"] += 1
+        return pim
+
+    def _predict(self, pim, t: float) -> NavEstimate:
+        e = self._last
+        bias = gtsam.imuBias.ConstantBias(e.b_a, e.b_g)
+        nav = pim.predict(gtsam.NavState(gtsam.Rot3(e.R_wb), e.p_w, e.v_w), bias)
+        return NavEstimate(float(t), nav.attitude().matrix(), nav.position(), nav.velocity(), e.b_a, e.b_g)
+
+    def _keyframe(self, t: float, ids: np.ndarray, xy: np.ndarray, pim) -> NavEstimate:
+        o = self.options
+        t0 = time.perf_counter()
+        i0, i = self._i, self._i + 1
+        pred = self._predict(pim, t)
+        pose_pred = gtsam.Pose3(gtsam.Rot3(pred.R_wb), pred.p_w)
+        g = gtsam.NonlinearFactorGraph()
+        vals = gtsam.Values()
+        g.add(gtsam.CombinedImuFactor(X(i0), V(i0), X(i), V(i), B(i0), B(i), pim))
+        vals.insert(X(i), pose_pred)
+        vals.insert(V(i), pred.v_w)
+        vals.insert(B(i), gtsam.imuBias.ConstantBias(pred.b_a, pred.b_g))
+        stamps = {X(i): t, V(i): t, B(i): t}
+        # keyframes leaving the window: drop their track observations
+        t_old = t - o.window_s + 0.01  # a margin: never attach a factor to a key the smoother drops now
+        for k in [k for k, tk in self._kf_t.items() if tk < t_old]:
+            del self._kf_t[k]
+            self._kf_pose.pop(k, None)
+        self._kf_t[i] = t
+        self._kf_pose[i] = pose_pred
+        used = self._vision_factors(i, ids, xy, g, vals, stamps)
+        try:
+            self._update(g, vals, stamps)
+            est = self._read(i, t)
+        except (RuntimeError, ValueError) as e:  # IndeterminateLinearSystemException and friends
+            return self._reset(pred, i, f"{type(e).__name__}: {e}", t0)
+        self._i = i
+        self._last = est
+        h = self.health
+        h["tracks_used"] = used
+        self._lm_t = {j: tl for j, tl in self._lm_t.items() if tl >= t - o.window_s}
+        h["landmarks_alive"] = len(self._lm_t)  # in the smoother, observed now or within the window
+        h["keyframes"] += 1
+        h["last_update_ms"] = 1e3 * (time.perf_counter() - t0)
+        return est
+
+    def _vision_factors(self, i: int, ids, xy, g, vals, stamps) -> int:
+        """Add the frame's observations: factors for landmarks in the graph, triangulation of ready tracks.
+        Returns the number of tracks that got a factor."""
+        o = self.options
+        tracks = {}
+        used = 0
+        cams = {}  # keyframe -> (R_wc, p_wc)
+
+        def cam(k):
+            if k not in cams:
+                c = self._kf_pose[k].compose(self._body_P_cam)
+                cams[k] = (c.rotation().matrix(), c.translation())
+            return cams[k]
+
+        for j, m in zip(ids.tolist(), xy):
+            tr = self._tracks.get(j) or Track()
+            tr.obs = [(k, q) for k, q in tr.obs if k in self._kf_t]
+            tr.obs.append((i, m))
+            tracks[j] = tr
+            if tr.in_graph:
+                g.add(self._proj(m, i, j))
+                stamps[L(j)] = self._lm_t[j] = self._kf_t[i]
+                used += 1
+                continue
+            if len(tr.obs) < 2 or used >= o.max_landmarks_per_frame:
+                continue
+            k0, m0 = tr.obs[0]
+            if parallax_deg(cam(k0)[0], m0, cam(i)[0], m) < o.min_parallax_deg:
+                continue
+            Rs = [cam(k)[0] for k, _ in tr.obs]
+            ps = [cam(k)[1] for k, _ in tr.obs]
+            ms = [q for _, q in tr.obs]
+            p_w = triangulate(Rs, ps, ms)
+            if not reprojection_ok(p_w, Rs, ps, ms, o.max_reprojection_sigmas * o.pixel_sigma, o.min_depth,
+                                   o.max_depth):
+                tr.obs = tr.obs[1:]  # drop the oldest; it may be the bad one
+                continue
+            vals.insert(L(j), p_w)
+            for k, q in tr.obs:
+                g.add(self._proj(q, k, j))
+            stamps[L(j)] = self._lm_t[j] = self._kf_t[i]
+            tr.in_graph = True
+            used += 1
+        # tracks that ended: their landmarks stay until marginalised by the lag
+        self._tracks = tracks
+        return used
+
+    def _proj(self, m: np.ndarray, k: int, j: int) -> gtsam.GenericProjectionFactorCal3_S2:
+        return gtsam.GenericProjectionFactorCal3_S2(m, self._pix_noise, X(k), L(j), self._K, self._body_P_cam)
+
+    def _read(self, i: int, t: float) -> NavEstimate:
+        s = self._smoother
+        est = s.calculateEstimate()
+        for k in self._kf_t:
+            if est.exists(X(k)):
+                self._kf_pose[k] = est.atPose3(X(k))
+        pose, v, b = est.atPose3(X(i)), est.atVector(V(i)), est.atConstantBias(B(i))
+        cov = self._covariance(i, pose) if self.options.covariance else None
+        return NavEstimate(float(t), pose.rotation().matrix(), pose.translation(), np.asarray(v, float),
+                           b.accelerometer(), b.gyroscope(), cov)
+
+    def _update(self, g, vals, stamps) -> None:
+        """One smoother update (a seam for tests that inject GTSAM failures)."""
+        self._smoother.update(g, vals, stamps)
+
+    def _covariance(self, i: int, pose: gtsam.Pose3) -> np.ndarray | None:
+        """Joint marginal (9, 9) of [rotation, position (body frame, as Pose3), velocity (rotated into the body
+        frame, as GTSAM's NavState)] of keyframe i; None (and counted) if GTSAM cannot compute it."""
+        try:
+            J = self._smoother.getISAM2().jointMarginalCovariance([X(i), V(i)]).fullMatrix()
+        except RuntimeError:
+            self.health["covariance_failures"] += 1
+            return None
+        T = np.eye(9)
+        T[6:, 6:] = pose.rotation().matrix().T
+        return T @ J @ T.T
+
+    def _reset(self, pred: NavEstimate, i: int, why: str, t0: float) -> NavEstimate:
+        """GTSAM failed: restart the smoother at keyframe i from the IMU prediction of the last good state."""
+        self.health["resets"] += 1
+        self.health["last_error"] = why
+        self._start(pred, self.options.reset_prior, i)
+        self.health["landmarks_alive"] = 0
+        self.health["tracks_used"] = 0
+        self.health["last_update_ms"] = 1e3 * (time.perf_counter() - t0)
+        return self._last

@@ -1,0 +1,90 @@
+"""Options of the VIO smoother (estimator/smoother.py): noise models, window, keyframe policy, extrinsic."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+R_BC_DEFAULT = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+"""Camera optical -> FRD body (columns x_c = b2, y_c = b3, z_c = b1)."""
+
+
+def _default_T_bc() -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = R_BC_DEFAULT
+    T[:3, 3] = (0.05, 0.0, 0.0)
+    return T
+
+
+class SmootherError(ValueError):
+    """An input the smoother refuses (out of order, non-finite, malformed); its state is unchanged."""
+
+
+@dataclass(frozen=True)
+class PriorSigmas:
+    """Standard deviations of the initial (or reset) state prior."""
+
+    rotation: float = 1e-3
+    """Per axis [rad] (body frame)."""
+    position: float = 1e-3
+    """Per axis [m] (body frame, as GTSAM's Pose3)."""
+    velocity: float = 1e-2
+    """Per axis [m/s] (world)."""
+    accel_bias: float = 0.1
+    """Per axis [m/s^2] (the phone IMU's turn-on bias is 0.05)."""
+    gyro_bias: float = 1e-2
+    """Per axis [rad/s] (turn-on bias 5e-3)."""
+
+
+@dataclass(frozen=True)
+class SmootherOptions:
+    """Options of :class:`Smoother` (defaults: the phone of DESIGN.md, 320 x 240 camera with fx = 228.5 px)."""
+
+    window_s: float = 3.0
+    """Fixed lag: keyframes older than this behind the newest are marginalised [s]. Measured on the 0.9 m/s
+    figure-8 with default sensors: 1 s and 2 s diverged where the view holds under 15 tracks; 3 s held."""
+    keyframe_every: int = 5
+    """Every k-th camera frame is a keyframe (k = 5: 6 Hz at 30 Hz); the others return the IMU prediction from
+    the last keyframe. Measured (0.9 m/s figure-8, 3 s window, covariance on): k = 1 diverged, k = 2 took
+    41 ms median per update, k = 4 17 ms, k = 5 12.6 ms (p99 32 ms) at the same accuracy (6-9 mm RMSE)."""
+    gravity: float = 9.81
+    """|g| [m/s^2]; world NED."""
+    gyro_noise_density: float = 1.7e-4
+    """[rad/s/sqrt(Hz)]."""
+    accel_noise_density: float = 2.9e-3
+    """[m/s^2/sqrt(Hz)]."""
+    gyro_bias_walk: float = 2e-5
+    """[rad/s^2/sqrt(Hz)] (>= 1e-6 keeps iSAM2's Cholesky well posed, dependency notes)."""
+    accel_bias_walk: float = 3e-3
+    """[m/s^3/sqrt(Hz)]."""
+    integration_sigma: float = 1e-5
+    """Preintegration integration noise [m/s^2/sqrt(Hz)-ish, GTSAM's integrationCovariance]."""
+    pixel_sigma: float = 0.5 / 228.5
+    """Feature noise per coordinate in normalised units (sigma_px / fx) [-]."""
+    huber_k: float = 1.5
+    """Huber threshold in standard deviations."""
+    min_parallax_deg: float = 3.0
+    """A track is triangulated once two of its observations differ by this much parallax [deg] (1 deg let
+    poorly triangulated points in and diverged with 0.5 px noise, measured)."""
+    max_reprojection_sigmas: float = 6.0
+    """A triangulated point must reproject within this many pixel sigmas in every observation."""
+    min_depth: float = 0.15
+    """Nearest accepted landmark depth [m]."""
+    max_depth: float = 20.0
+    """Farthest accepted landmark depth [m]."""
+    max_landmarks_per_frame: int = 50
+    """New landmarks are triangulated only while the frame has fewer landmark observations than this (older
+    tracks first): the lever on the update and covariance cost."""
+    max_imu_extrapolation_s: float = 0.05
+    """A frame may be this far ahead of the newest IMU sample (the last sample is held) [s]."""
+    T_bc: np.ndarray = field(default_factory=_default_T_bc)
+    """Camera pose in the body (4, 4): optical frame looking along b1, 5 cm ahead."""
+    prior: PriorSigmas = PriorSigmas()
+    """Sigmas of the initial prior (used by :meth:`Smoother.initialize` when none are given)."""
+    reset_prior: PriorSigmas = PriorSigmas(rotation=5e-3, position=1e-2, velocity=5e-2, accel_bias=0.05,
+                                           gyro_bias=5e-3)
+    """Sigmas of the prior placed on the last good state when a guarded update resets the smoother."""
+    relinearize_threshold: float = 0.01
+    """iSAM2 relinearisation threshold."""
+    covariance: bool = True
+    """Compute the 9x9 marginal covariance of each keyframe estimate."""
