@@ -15,12 +15,17 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 from estimator.smoother import Smoother, SmootherOptions  # noqa: E402
 from estimator.smoother_smart import SmartSmoother  # noqa: E402
-from test_smoother import fly, position_rmse, truth  # noqa: E402
+from phonepilot.vio_data import fly, truth  # noqa: E402
 
+
+
+def position_rmse(out) -> np.ndarray:
+    """Per-axis RMSE (3,) [m] of (estimate, truth) pairs."""
+    e = np.array([est.p_w - tru.p_w for est, tru in out])
+    return np.sqrt(np.mean(e ** 2, axis=0))
 
 def main() -> None:
     ap = argparse.ArgumentParser()

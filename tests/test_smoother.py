@@ -8,41 +8,7 @@ import pytest
 from control import so3
 from estimator.smoother import Smoother, SmootherError, SmootherOptions
 from estimator.types import FeatureFrame, ImuSample, NavEstimate
-from phonepilot.config import FlightConfig
-from phonepilot.experiments import build_mission
-from phonepilot.runner import LockstepFlight
-from sim.camera import CameraModel
-from sim.camera_sources import LandmarkSource
-from sim.imu import ImuOptions
-from sim.landmarks import LandmarkCameraOptions
-from sim.world import build_room
-
-
-def fly(ideal: bool, duration: float, seed: int = 0, speed: float = 0.9) -> dict:
-    """Fly the figure-8 in lockstep; return the 200 Hz log and the camera frames as FeatureFrames."""
-    model = CameraModel()
-    cam_opts = LandmarkCameraOptions(noise_sigma_px=0.0) if ideal else LandmarkCameraOptions()
-    obs = []
-    flight = LockstepFlight(build_mission(FlightConfig(experiment="figure8", speed=speed)), seed,
-                            room_builder=lambda c, s: build_room(c, "grasp_lab", s),
-                            camera_factory=lambda c, room, s: LandmarkSource(room, model, s, cam_opts),
-                            phone_imu=ImuOptions.ideal() if ideal else ImuOptions(),
-                            on_frame=lambda frame, t_available: obs.append(frame))
-    try:
-        log = flight.run(duration=duration).log
-    finally:
-        flight.close()
-    frames = [FeatureFrame(o.t_capture, o.track_ids, o.uv, model.pixels_to_normalised(o.uv)) for o in obs]
-    imu = [ImuSample(float(t), a, g) for t, a, g in zip(log["t"], log["imu_accel_b"], log["imu_gyro_b"])]
-    return {"log": log, "frames": frames, "imu": imu}
-
-
-def truth(log: dict, t: float) -> NavEstimate:
-    """The true state at t (linear interpolation of the 200 Hz log; rotation of the nearest sample)."""
-    k = int(np.argmin(np.abs(log["t"] - t)))
-    p = np.array([np.interp(t, log["t"], log["p_w"][:, a]) for a in range(3)])
-    v = np.array([np.interp(t, log["t"], log["v_w"][:, a]) for a in range(3)])
-    return NavEstimate(t, so3.quat_to_rot(log["q_wxyz"][k]), p, v)
+from phonepilot.vio_data import fly, truth
 
 
 def run(data: dict, t_start: float, t_end: float, options: SmootherOptions = SmootherOptions(),
