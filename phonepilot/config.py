@@ -7,7 +7,7 @@ from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 EXPERIMENTS = ("step", "figure8", "ces")
-ESTIMATORS = ("truth",)
+ESTIMATORS = ("truth", "smoother")
 CAMERAS = ("render", "landmarks")
 ROOM_OF = {"step": "grasp_lab", "figure8": "grasp_lab", "ces": "ces_stage"}
 MAX_SPEED = 3.0
@@ -29,7 +29,8 @@ class FlightConfig:
     """Peak speed of the tracked trajectory [m/s], in (0, 3]; the paper flew 0.5, 0.9, 1.8, 2.3. figure8 and
     ces use it; step (raw setpoint jumps) does not."""
     estimator: str = "truth"
-    """Where the controller's state comes from: truth (the simulator's state)."""
+    """Where the controller's state comes from: truth (the simulator's state) or smoother (the GTSAM VIO
+    smoother at keyframes plus the 200 Hz preintegration front; for now with the landmark camera only)."""
     camera: str = "render"
     """render (pybullet images, distorted) or landmarks (projected landmark map, fast)."""
     seed: int = 0
@@ -56,6 +57,9 @@ class FlightConfig:
         choice("experiment", EXPERIMENTS)
         choice("estimator", ESTIMATORS)
         choice("camera", CAMERAS)
+        if self.estimator == "smoother" and self.camera != "landmarks":
+            raise ConfigError("estimator smoother flies with the landmark camera for now (--camera landmarks); "
+                              "the rendered-camera VIO path is not accurate yet (issue 3)")
         s = self.speed
         if isinstance(s, bool) or not isinstance(s, (int, float)) or not math.isfinite(s) or not 0.0 < s <= MAX_SPEED:
             raise ConfigError(f"speed must be in (0, {MAX_SPEED:g}] m/s, got {s!r}")

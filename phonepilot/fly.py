@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+from functools import partial
 import math
 import platform
 import sys
@@ -13,7 +14,7 @@ import numpy as np
 
 from control.params import QuadrotorParams
 from evaluation.atomic import atomic_write_text
-from evaluation.flight_metrics import step_metrics, tracking_metrics
+from evaluation.flight_metrics import estimation_metrics, step_metrics, tracking_metrics
 from evaluation.report import format_summary_table, write_report
 from evaluation.trajectory import PoseTrajectory, write_tum
 from phonepilot.config import FlightConfig
@@ -56,11 +57,16 @@ def run_flight(config: FlightConfig, progress: Callable[[float, float], None] | 
         if recorder is not None:
             recorder(frame, t_available)
 
+    state_source = None
+    if config.estimator == "smoother":
+        from phonepilot.estimators import SmootherStateSource
+        state_source = partial(SmootherStateSource, camera_model=model)
     flight = LockstepFlight(
         mission, config.seed, params=params,
         room_builder=lambda c, seed: build_room(c, config.room, seed),
         camera_factory=_camera_factory(config, model), physics_hz=config.physics_hz,
-        control_hz=config.control_hz, motor_lag=config.motor_lag, on_frame=on_frame)
+        control_hz=config.control_hz, motor_lag=config.motor_lag, on_frame=on_frame,
+        state_source_factory=state_source)
     try:
         result = flight.run(progress)
         room = flight.room
@@ -83,6 +89,10 @@ def compute_metrics(config: FlightConfig, mission, result) -> dict:
          "link": result.stats}
     if mask.any():
         m["tracking"] = tracking_metrics(L["t"], L["p_w"], L["v_w"], L["q_wxyz"], L["p_d"], L["v_d"], mask)
+    if config.estimator != "truth" and mask.any():
+        gt = PoseTrajectory(L["t"], L["vicon_p"], L["vicon_q"], L["v_w"])
+        est = PoseTrajectory(L["t"][mask], L["p_est"][mask], L["q_est"][mask], L["v_est"][mask])
+        m["estimation"] = {"control": estimation_metrics(gt, est)}  # the 200 Hz state the controller flew on
     if config.experiment == "step" and result.completed:
         md = mission.metadata
         # the last step's window ends with the tracking phase, not with the landing
@@ -111,6 +121,10 @@ def write_run_folder(out: Path, config: FlightConfig, mission, result, images, r
         write_tum(tmp / "groundtruth.tum", gt, header="Vicon ground truth, NED world, 200 Hz")
         write_tum(tmp / "truth.tum", truth, header="simulator true pose, NED world, 200 Hz")
         write_tum(tmp / "setpoint.tum", sp, header="desired position, commanded attitude, NED world")
+        if config.estimator != "truth":
+            ctl = PoseTrajectory(L["t"], L["p_est"], L["q_est"], L["v_est"])
+            write_tum(tmp / "estimate_control.tum", ctl, header=f"{config.estimator}: the 200 Hz state the "
+                      "controller flew on, NED world")
         np.savez_compressed(tmp / "flight.npz", phase_names=np.array(PHASES), **L)
         atomic_write_text(tmp / "metrics.json", json.dumps(metrics, indent=2, default=_json_default) + "\n")
         write_report(tmp)

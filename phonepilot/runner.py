@@ -14,6 +14,8 @@ import numpy as np
 from bridge.pipe import pipe_pair
 from control import so3
 from control.params import GRAVITY, QuadrotorParams
+from estimator.types import ImuSample as EstImuSample
+from estimator.types import NavEstimate
 from evaluation.trajectory import rots_to_quats
 from phonepilot.phone import Phone, StateEstimate
 from phonepilot.seeds import sensor_rng
@@ -30,7 +32,7 @@ class FlightLog:
 
     rows: dict = field(default_factory=lambda: {k: [] for k in (
         "t", "p_w", "v_w", "R_wb", "omega_b", "p_d", "v_d", "a_d", "yaw_d", "R_d", "phase", "thrust",
-        "motor_f", "imu_accel_b", "imu_gyro_b", "imu_b_a", "imu_b_g")})
+        "motor_f", "imu_accel_b", "imu_gyro_b", "imu_b_a", "imu_b_g", "p_est", "v_est", "R_est")})
 
     def append(self, **kw) -> None:
         for k, v in kw.items():
@@ -41,6 +43,7 @@ class FlightLog:
         R_wb, R_d = a.pop("R_wb").reshape(-1, 3, 3), a.pop("R_d").reshape(-1, 3, 3)
         a["q_wxyz"] = rots_to_quats(R_wb)
         a["q_d"] = rots_to_quats(R_d)
+        a["q_est"] = rots_to_quats(a.pop("R_est").reshape(-1, 3, 3))
         a["tilt_deg"] = np.degrees(np.arccos(np.clip(R_wb[:, 2, 2], -1.0, 1.0)))
         a["vicon_p"], a["vicon_q"] = vicon.measure_batch(a["p_w"].reshape(-1, 3), R_wb)
         return a
@@ -76,7 +79,7 @@ class LockstepFlight:
                  room_builder: Callable | None = None, camera_factory: Callable | None = None,
                  physics_hz: int = 1000, control_hz: int = 200, motor_lag: bool = True,
                  p0_w=None, phone_imu: ImuOptions = ImuOptions(), vicon: ViconOptions = ViconOptions(),
-                 on_frame: Callable | None = None):
+                 on_frame: Callable | None = None, state_source_factory: Callable | None = None):
         ap_ratio, ctrl_ratio = physics_hz / autopilot_options.rate_hz, physics_hz / control_hz
         if ap_ratio < 1 or ctrl_ratio < 1 or ap_ratio % 1 or ctrl_ratio % 1:
             raise ValueError(f"physics_hz ({physics_hz}) must be a whole multiple of the autopilot rate "
@@ -104,7 +107,11 @@ class LockstepFlight:
             self.phone = Phone(params, mission, link_phone, **kwargs)
             self.phone_imu = ImuModel(replace(phone_imu, rate_hz=float(control_hz)), sensor_rng(seed, "phone_imu"))
             self.vicon = Vicon(vicon, sensor_rng(seed, "vicon"))
+            self.state_source = None
             self.camera = camera_factory(self.client, self.room, seed) if camera_factory else None
+            s0 = self.vehicle.state
+            self.state_source = state_source_factory(NavEstimate(0.0, s0.R_wb, s0.p_w, np.zeros(3))) \
+                if state_source_factory else None
         except BaseException:
             self.close()
             raise
@@ -148,6 +155,8 @@ class LockstepFlight:
                         n_frames += 1
                         if self.on_frame is not None:
                             self.on_frame(frame, t)
+                        if self.state_source is not None:
+                            self.state_source.on_frame(frame)
             if k % ctrl_every == 0:
                 # the phone IMU's sample: mean acceleration and mean rate (the rotation increment) over
                 # its interval, as a preintegrating consumer expects
@@ -156,9 +165,13 @@ class LockstepFlight:
                 w_phone = so3.log(R_phone.T @ state.R_wb) / T_imu if k else state.omega_b
                 R_mid = R_phone @ so3.exp(0.5 * T_imu * w_phone)  # the body frame in mid-interval
                 v_phone, R_phone = state.v_w, state.R_wb
-                est = StateEstimate(t, state.p_w, state.v_w, state.R_wb, state.a_w)
+                imu = self.phone_imu.measure(t, R_mid.T @ (a_phone - GRAVITY_W), w_phone)
+                if self.state_source is None:
+                    est = StateEstimate(t, state.p_w, state.v_w, state.R_wb, state.a_w)
+                else:
+                    est = self.state_source.on_imu(EstImuSample(t, imu.accel_b, imu.gyro_b))
                 d, cmd, phase = phone.step(est)
-                self._log(log, t, state, R_mid.T @ (a_phone - GRAVITY_W), w_phone, d, cmd, phase)
+                self._log(log, t, state, imu, est, d, cmd, phase)
                 if progress is not None and k % (ctrl_every * 200) == 0:
                     progress(t, T)
             if k % ap_every == 0:
@@ -175,15 +188,14 @@ class LockstepFlight:
                     return log, True, reason, n_frames
         return log, False, "", n_frames
 
-    def _log(self, log: FlightLog, t: float, state, f_b: np.ndarray, w_b: np.ndarray, d, cmd, phase: str) -> None:
-        """One 200 Hz row; the phone IMU samples the specific force f_b and rate w_b, means over its 5 ms."""
-        imu = self.phone_imu.measure(t, f_b, w_b)
+    def _log(self, log: FlightLog, t: float, state, imu, est: StateEstimate, d, cmd, phase: str) -> None:
+        """One 200 Hz row: truth, the phone IMU sample, the controller's estimate, the setpoint."""
         R_d = cmd.R_c if cmd is not None else so3.from_euler_zyx(0.0, 0.0, d.yaw)
         log.append(t=t, p_w=state.p_w, v_w=state.v_w, R_wb=state.R_wb, omega_b=state.omega_b, p_d=d.p_w,
                    v_d=d.v_w, a_d=d.a_w, yaw_d=d.yaw, R_d=R_d, phase=PHASES.index(phase),
                    thrust=cmd.thrust if cmd is not None else 0.0, motor_f=self.vehicle.motors.f,
                    imu_accel_b=imu.accel_b, imu_gyro_b=imu.gyro_b, imu_b_a=self.phone_imu.b_a.copy(),
-                   imu_b_g=self.phone_imu.b_g.copy())
+                   imu_b_g=self.phone_imu.b_g.copy(), p_est=est.p_w, v_est=est.v_w, R_est=est.R_wb)
 
     def _crash_check(self, s) -> tuple[bool, str]:
         """Called every 20 ms on a fresh state. A touch-down counts as a crash when the vertical speed 20 ms

@@ -63,6 +63,7 @@ def test_existing_out_folder_is_not_overwritten(tmp_path):
     ({"motor_lag": "no"}, "motor_lag must be true or false"),
     ({"seed": True}, "seed must be a non-negative integer"),
     ({"speed": "2"}, "speed must be in"),
+    ({"estimator": "smoother", "camera": "render"}, "landmark camera for now"),
 ])
 def test_bad_config_values_are_refused_before_flying(tmp_path, bad, words):
     cfg = tmp_path / "c.json"

@@ -141,3 +141,15 @@ def test_whole_figure8_with_the_rendered_camera_completes():
     assert m["completed"], m["status"]
     assert m["link"]["camera_frames"] >= 30 * 60
 
+
+
+def test_closed_loop_on_the_smoother_flies_the_fast_figure8():
+    """The controller flies on the VIO state (smoother + front, landmark camera) through the 2.3 m/s figure-8:
+    the estimate stays within 3 cm per axis of Vicon, and tracking stays close to the truth-state flight's."""
+    m = fly_metrics(experiment="figure8", speed=2.3, estimator="smoother")
+    assert m["completed"], m["status"]
+    est = m["estimation"]["control"]
+    assert max(est["position_rmse_m"][a] for a in "xyz") <= 0.03, est["position_rmse_m"]
+    assert max(est["velocity_rmse_mps"][a] for a in "xyz") <= 0.04, est["velocity_rmse_mps"]
+    assert est["angle_rmse_deg"] <= 0.5
+    assert m["tracking"]["position_rmse_m"]["norm"] <= 0.04

@@ -1,0 +1,83 @@
+"""State sources for the phone's controller: the simulator's truth, or the VIO pipeline (smoother + front).
+
+A state source takes the phone IMU's samples (200 Hz) and the camera's frames (after their latency) and gives
+the controller's StateEstimate at each control step.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from collections import deque
+
+from control import so3
+from estimator.front import PreintegrationFront
+from estimator.frontend import CameraIntrinsics, Frontend
+from estimator.smoother import Smoother, SmootherOptions
+from estimator.types import FeatureFrame, ImuSample, NavEstimate
+from phonepilot.phone import StateEstimate
+
+
+class SmootherStateSource:
+    """The GTSAM fixed-lag smoother at the keyframes, carried to every IMU sample by the preintegration front.
+
+    Starts from the pad's known pose at rest (as a user places the vehicle). Takes the landmark camera's
+    observations (pixels, converted to normalised coordinates with the camera model) or rendered images,
+    which go through the OpenCV front end with the gyro's rotation between frames as its prior."""
+
+    def __init__(self, initial: NavEstimate, camera_model, options: SmootherOptions = SmootherOptions()):
+        self.model = camera_model
+        m = camera_model
+        self.frontend = Frontend(CameraIntrinsics(fx=m.fx, fy=m.fy, cx=m.cx, cy=m.cy, width=m.width,
+                                                  height=m.height, k1=m.k1, k2=m.k2, p1=m.p1, p2=m.p2))
+        self._R_bc = np.asarray(m.R_bc, float)
+        self._gyro_R = deque(maxlen=64)  # (t, R_b0b): the gyro-integrated attitude, for the front end's prior
+        self._R_acc = np.eye(3)
+        self._t_prev_imu = initial.t
+        self._R_at_prev_frame = None
+        self.smoother = Smoother(options)
+        self.smoother.initialize(initial)
+        self.front = PreintegrationFront()
+        self._initial = initial
+        self._keyframes = 0
+        self.latest: NavEstimate | None = None
+
+    def on_imu(self, s: ImuSample) -> StateEstimate:
+        self.smoother.add_imu(s)
+        self._R_acc = self._R_acc @ so3.exp(np.asarray(s.gyro_b) * (s.t - self._t_prev_imu))
+        self._t_prev_imu = s.t
+        self._gyro_R.append((s.t, self._R_acc))
+        if not self.front.anchored:
+            self.front.add_imu(s)
+            est = self.front.set_anchor(self._initial)
+        else:
+            est = self.front.add_imu(s)
+        self.latest = est
+        return StateEstimate(est.t, est.p_w, est.v_w, est.R_wb, None)
+
+    def _gyro_attitude_at(self, t: float) -> np.ndarray:
+        best = self._gyro_R[0][1] if self._gyro_R else np.eye(3)
+        for t_k, R_k in self._gyro_R:
+            if t_k <= t + 1e-9:
+                best = R_k
+        return best
+
+    def on_frame(self, frame) -> None:
+        if frame.t_capture <= self.smoother.t_frame:
+            return  # the frame of the initial state itself
+        gray = getattr(frame, "gray", None)
+        if gray is not None:  # a rendered image: the front end tracks it
+            R_now = self._gyro_attitude_at(frame.t_capture)
+            prior = None
+            if self._R_at_prev_frame is not None:
+                R_b0b1 = self._R_at_prev_frame.T @ R_now
+                prior = self._R_bc.T @ R_b0b1.T @ self._R_bc
+            self._R_at_prev_frame = R_now
+            ff = self.frontend.process(frame.t_capture, gray, prior)
+        else:  # the landmark camera's tracks
+            uv = np.asarray(frame.uv, float)
+            ff = FeatureFrame(frame.t_capture, np.asarray(frame.track_ids), uv, self.model.pixels_to_normalised(uv))
+        est = self.smoother.add_frame(ff)
+        kf = self.smoother.health.get("keyframes", 0)
+        if est is not None and kf != self._keyframes:  # a new keyframe estimate: re-anchor the front
+            self._keyframes = kf
+            self.front.set_anchor(est)
