@@ -20,11 +20,13 @@ from phonepilot.phone import StateEstimate
 class SmootherStateSource:
     """The GTSAM fixed-lag smoother at the keyframes, carried to every IMU sample by the preintegration front.
 
-    Starts from the pad's known pose at rest (as a user places the vehicle). Takes the landmark camera's
+    Starts from the pad's known pose at rest (as a user places the vehicle): until ``start_time`` (the
+    take-off) the vehicle sits on the pad with its motors off, and the smoother starts there, then. Takes the landmark camera's
     observations (pixels, converted to normalised coordinates with the camera model) or rendered images,
     which go through the OpenCV front end with the gyro's rotation between frames as its prior."""
 
-    def __init__(self, initial: NavEstimate, camera_model, options: SmootherOptions = SmootherOptions()):
+    def __init__(self, initial: NavEstimate, camera_model, options: SmootherOptions = SmootherOptions(),
+                 start_time: float = 0.0):
         self.model = camera_model
         m = camera_model
         self.frontend = Frontend(CameraIntrinsics(fx=m.fx, fy=m.fy, cx=m.cx, cy=m.cy, width=m.width,
@@ -35,13 +37,24 @@ class SmootherStateSource:
         self._t_prev_imu = initial.t
         self._R_at_prev_frame = None
         self.smoother = Smoother(options)
-        self.smoother.initialize(initial)
         self.front = PreintegrationFront()
         self._initial = initial
+        self.start_time = start_time
         self._keyframes = 0
         self.latest: NavEstimate | None = None
 
     def on_imu(self, s: ImuSample) -> StateEstimate:
+        if not self.smoother.initialized:
+            if s.t < self.start_time:  # on the pad, motors off
+                i = self._initial
+                return StateEstimate(s.t, i.p_w, i.v_w, i.R_wb, None)
+            i = self._initial
+            self._initial = NavEstimate(s.t, i.R_wb, i.p_w, i.v_w, i.b_a, i.b_g)
+            self.smoother.initialize(self._initial)
+            self._t_prev_imu = s.t
+            self.front.add_imu(s)
+            est = self.front.set_anchor(self._initial)
+            return StateEstimate(est.t, est.p_w, est.v_w, est.R_wb, None)
         self.smoother.add_imu(s)
         self._R_acc = self._R_acc @ so3.exp(np.asarray(s.gyro_b) * (s.t - self._t_prev_imu))
         self._t_prev_imu = s.t
@@ -62,7 +75,7 @@ class SmootherStateSource:
         return best
 
     def on_frame(self, frame) -> None:
-        if frame.t_capture <= self.smoother.t_frame:
+        if not self.smoother.initialized or frame.t_capture <= self.smoother.t_frame:
             return  # the frame of the initial state itself
         gray = getattr(frame, "gray", None)
         if gray is not None:  # a rendered image: the front end tracks it

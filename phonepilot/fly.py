@@ -60,7 +60,8 @@ def run_flight(config: FlightConfig, progress: Callable[[float, float], None] | 
     state_source = None
     if config.estimator == "smoother":
         from phonepilot.estimators import SmootherStateSource
-        state_source = partial(SmootherStateSource, camera_model=model)
+        state_source = partial(SmootherStateSource, camera_model=model,
+                               start_time=mission.phase_window("takeoff")[0])
     flight = LockstepFlight(
         mission, config.seed, params=params,
         room_builder=lambda c, seed: build_room(c, config.room, seed),
