@@ -126,7 +126,9 @@ def write_run_folder(out: Path, config: FlightConfig, mission, result, images, r
             ctl = PoseTrajectory(L["t"], L["p_est"], L["q_est"], L["v_est"])
             write_tum(tmp / "estimate_control.tum", ctl, header=f"{config.estimator}: the 200 Hz state the "
                       "controller flew on, NED world")
-        np.savez_compressed(tmp / "flight.npz", phase_names=np.array(PHASES), **L)
+        est_keys = ("p_est", "v_est", "q_est")  # on true state these equal the truth: leave them out
+        arrays = {k: v for k, v in L.items() if config.estimator != "truth" or k not in est_keys}
+        np.savez_compressed(tmp / "flight.npz", phase_names=np.array(PHASES), **arrays)
         atomic_write_text(tmp / "metrics.json", json.dumps(metrics, indent=2, default=_json_default) + "\n")
         write_report(tmp)
         inside = _inside(rerun_path, out) if rerun_path is not None else None
