@@ -10,6 +10,7 @@ import numpy as np
 from collections import deque
 
 from control import so3
+from control.params import GRAVITY
 from estimator.front import PreintegrationFront
 from estimator.frontend import CameraIntrinsics, Frontend
 from estimator.smoother import Smoother, SmootherOptions
@@ -21,7 +22,8 @@ class SmootherStateSource:
     """The GTSAM fixed-lag smoother at the keyframes, carried to every IMU sample by the preintegration front.
 
     Starts from the pad's known pose at rest (as a user places the vehicle): until ``start_time`` (the
-    take-off) the vehicle sits on the pad with its motors off, and the smoother starts there, then. Takes the landmark camera's
+    take-off) the vehicle sits on the pad with its motors off: the mean IMU readings there give the initial gyro
+    and accelerometer biases (static initialisation, with the pad's attitude), and the smoother starts then. Takes the landmark camera's
     observations (pixels, converted to normalised coordinates with the camera model) or rendered images,
     which go through the OpenCV front end with the gyro's rotation between frames as its prior."""
 
@@ -40,16 +42,23 @@ class SmootherStateSource:
         self.front = PreintegrationFront()
         self._initial = initial
         self.start_time = start_time
+        self._static: list = []
         self._keyframes = 0
         self.latest: NavEstimate | None = None
 
     def on_imu(self, s: ImuSample) -> StateEstimate:
         if not self.smoother.initialized:
-            if s.t < self.start_time:  # on the pad, motors off
+            if s.t < self.start_time:  # on the pad, motors off: static, the IMU reads its biases
+                self._static.append((np.asarray(s.accel_b, float), np.asarray(s.gyro_b, float)))
                 i = self._initial
                 return StateEstimate(s.t, i.p_w, i.v_w, i.R_wb, None)
             i = self._initial
-            self._initial = NavEstimate(s.t, i.R_wb, i.p_w, i.v_w, i.b_a, i.b_g)
+            b_a, b_g = i.b_a, i.b_g
+            if len(self._static) >= 100:  # at least 0.5 s at rest: take the biases from the means
+                acc = np.mean([a for a, _ in self._static[20:]], axis=0)  # skip the first 0.1 s
+                b_g = np.mean([g for _, g in self._static[20:]], axis=0)
+                b_a = acc - i.R_wb.T @ np.array([0.0, 0.0, -GRAVITY])
+            self._initial = NavEstimate(s.t, i.R_wb, i.p_w, i.v_w, b_a, b_g)
             self.smoother.initialize(self._initial)
             self._t_prev_imu = s.t
             self.front.add_imu(s)
