@@ -14,14 +14,13 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pybullet as p
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from control.so3 import from_euler_zyx  # noqa: E402
-from estimator.frontend import CameraIntrinsics, Frontend, epipolar_distance  # noqa: E402
-from sim.camera import CameraModel, RenderedCamera, RenderOptions  # noqa: E402
-from sim.world import build_room  # noqa: E402
+from estimator.frontend import Frontend, epipolar_distance  # noqa: E402
+from phonepilot.vio_data import intrinsics_of, render_sequence  # noqa: E402
+from sim.camera import CameraModel  # noqa: E402
 
 MODEL = CameraModel()
 DT = 1.0 / 30.0
@@ -35,18 +34,12 @@ def camera_pose(t: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 def render(room: str, n: int) -> list[np.ndarray]:
-    cid = p.connect(p.DIRECT)
-    try:
-        build_room(cid, room)
-        cam = RenderedCamera(cid, MODEL, RenderOptions(), seed=0)
-        return [cam.render(*camera_pose(k * DT))[0] for k in range(n)]
-    finally:
-        p.disconnect(cid)
+    return render_sequence(room, [camera_pose(k * DT) for k in range(n)], MODEL, seed=0)
 
 
 def run(images: list[np.ndarray], gyro: bool) -> dict:
     m = MODEL
-    fe = Frontend(CameraIntrinsics(m.fx, m.fy, m.cx, m.cy, m.width, m.height, m.k1, m.k2, m.p1, m.p2))
+    fe = Frontend(intrinsics_of(m))
     wall, cpu, counts, errs = [], [], [], []
     prev = None
     for k, img in enumerate(images):

@@ -12,10 +12,11 @@ from collections import deque
 from control import so3
 from control.params import GRAVITY
 from estimator.front import PreintegrationFront
-from estimator.frontend import CameraIntrinsics, Frontend
+from estimator.frontend import Frontend
 from estimator.smoother import Smoother, SmootherOptions
 from estimator.types import FeatureFrame, ImuSample, NavEstimate
 from phonepilot.phone import StateEstimate
+from phonepilot.vio_data import intrinsics_of
 
 
 class SmootherStateSource:
@@ -28,12 +29,13 @@ class SmootherStateSource:
     which go through the OpenCV front end with the gyro's rotation between frames as its prior."""
 
     def __init__(self, initial: NavEstimate, camera_model, options: SmootherOptions = SmootherOptions(),
-                 start_time: float = 0.0):
+                 start_time: float = 0.0, images: bool = False):
+        """images: frames are rendered images (through the front end, with a gyro prior) rather than the
+        landmark camera's tracks."""
         self.model = camera_model
-        m = camera_model
-        self.frontend = Frontend(CameraIntrinsics(fx=m.fx, fy=m.fy, cx=m.cx, cy=m.cy, width=m.width,
-                                                  height=m.height, k1=m.k1, k2=m.k2, p1=m.p1, p2=m.p2))
-        self._R_bc = np.asarray(m.R_bc, float)
+        self.images = images
+        self.frontend = Frontend(intrinsics_of(camera_model)) if images else None
+        self._R_bc = np.asarray(camera_model.R_bc, float)
         self._gyro_R = deque(maxlen=64)  # (t, R_b0b): the gyro-integrated attitude, for the front end's prior
         self._R_acc = np.eye(3)
         self._t_prev_imu = initial.t
@@ -65,9 +67,10 @@ class SmootherStateSource:
             est = self.front.set_anchor(self._initial)
             return StateEstimate(est.t, est.p_w, est.v_w, est.R_wb, None)
         self.smoother.add_imu(s)
-        self._R_acc = self._R_acc @ so3.exp(np.asarray(s.gyro_b) * (s.t - self._t_prev_imu))
-        self._t_prev_imu = s.t
-        self._gyro_R.append((s.t, self._R_acc))
+        if self.images:  # the front end's rotation prior between frames
+            self._R_acc = self._R_acc @ so3.exp(np.asarray(s.gyro_b) * (s.t - self._t_prev_imu))
+            self._t_prev_imu = s.t
+            self._gyro_R.append((s.t, self._R_acc))
         if not self.front.anchored:
             self.front.add_imu(s)
             est = self.front.set_anchor(self._initial)
@@ -88,6 +91,8 @@ class SmootherStateSource:
             return  # the frame of the initial state itself
         gray = getattr(frame, "gray", None)
         if gray is not None:  # a rendered image: the front end tracks it
+            if self.frontend is None:
+                raise ValueError("SmootherStateSource got an image frame; construct it with images=True")
             R_now = self._gyro_attitude_at(frame.t_capture)
             prior = None
             if self._R_at_prev_frame is not None:

@@ -61,7 +61,7 @@ def run_flight(config: FlightConfig, progress: Callable[[float, float], None] | 
     if config.estimator == "smoother":
         from phonepilot.estimators import SmootherStateSource
         state_source = partial(SmootherStateSource, camera_model=model,
-                               start_time=mission.phase_window("takeoff")[0])
+                               start_time=mission.phase_window("takeoff")[0], images=config.camera == "render")
     flight = LockstepFlight(
         mission, config.seed, params=params,
         room_builder=lambda c, seed: build_room(c, config.room, seed),

@@ -1,15 +1,17 @@
-"""Flights recorded for the estimators: the phone IMU and the landmark camera's tracks as estimator inputs,
-with the simulator's truth beside them (used by tests and benchmarks of the VIO backend)."""
+"""Simulator data for the estimators: flights recorded as estimator inputs (the phone IMU and the landmark
+camera's tracks) with the truth beside them, rendered image sequences, and the camera intrinsics the estimator
+takes (estimator/ cannot import sim/, so the translation lives here). Used by the flight, tests, benchmarks."""
 from __future__ import annotations
 
 import numpy as np
 
 from control import so3
+from estimator.frontend import CameraIntrinsics
 from estimator.types import FeatureFrame, ImuSample, NavEstimate
 from phonepilot.config import FlightConfig
 from phonepilot.experiments import build_mission
 from phonepilot.runner import LockstepFlight
-from sim.camera import CameraModel
+from sim.camera import CameraModel, RenderedCamera, RenderOptions
 from sim.camera_sources import LandmarkSource
 from sim.imu import ImuOptions
 from sim.landmarks import LandmarkCameraOptions
@@ -41,3 +43,22 @@ def truth(log: dict, t: float) -> NavEstimate:
     p = np.array([np.interp(t, log["t"], log["p_w"][:, a]) for a in range(3)])
     v = np.array([np.interp(t, log["t"], log["v_w"][:, a]) for a in range(3)])
     return NavEstimate(t, so3.quat_to_rot(log["q_wxyz"][k]), p, v)
+
+
+def intrinsics_of(m: CameraModel) -> CameraIntrinsics:
+    """The estimator's intrinsics of the simulator's camera model."""
+    return CameraIntrinsics(fx=m.fx, fy=m.fy, cx=m.cx, cy=m.cy, width=m.width, height=m.height,
+                            k1=m.k1, k2=m.k2, p1=m.p1, p2=m.p2)
+
+
+def render_sequence(room: str, poses, model: CameraModel = CameraModel(), seed: int = 0) -> list[np.ndarray]:
+    """Grey images (H, W) uint8 of ``room`` from each camera pose (R_wc, p_wc) in ``poses``, rendered
+    in-process in a pybullet client of its own."""
+    import pybullet as pb
+    cid = pb.connect(pb.DIRECT)
+    try:
+        build_room(cid, room)
+        cam = RenderedCamera(cid, model, RenderOptions(), seed=seed)
+        return [cam.render(R_wc, p_wc)[0] for R_wc, p_wc in poses]
+    finally:
+        pb.disconnect(cid)

@@ -121,12 +121,10 @@ class Vehicle:
 
     def reset(self, p_w, R_wb, v_w=(0, 0, 0), omega_b=(0, 0, 0)) -> None:
         """Teleport the body (tests, initial conditions)."""
-        from sim.frames import quat_wxyz_w_to_xyzw_p
-        from control.so3 import rot_to_quat
         c = self.client
         R_wb = np.asarray(R_wb, float)
         pb.resetBasePositionAndOrientation(self.body, frames.vec_w_to_p(np.asarray(p_w, float)).tolist(),
-                                           quat_wxyz_w_to_xyzw_p(rot_to_quat(R_wb)), physicsClientId=c)
+                                           frames.quat_wxyz_w_to_xyzw_p(so3.rot_to_quat(R_wb)), physicsClientId=c)
         omega_w = R_wb @ np.asarray(omega_b, float)
         pb.resetBaseVelocity(self.body, frames.vec_w_to_p(np.asarray(v_w, float)).tolist(),
                              frames.vec_w_to_p(omega_w).tolist(), physicsClientId=c)

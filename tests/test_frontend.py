@@ -3,25 +3,21 @@ outlier rejection, the CES backdrop, bad input, undistortion."""
 from __future__ import annotations
 
 import numpy as np
-import pybullet as p
 import pytest
 
 from control.so3 import exp, from_euler_zyx
 from estimator.frontend import (CameraIntrinsics, Frontend, FrontendError, FrontendOptions,
                                 epipolar_distance)
 from estimator.types import FeatureFrame
-from sim.camera import CameraModel, RenderedCamera, RenderOptions
-from sim.world import build_room
+from phonepilot.vio_data import intrinsics_of, render_sequence
+from sim.camera import CameraModel
 
 MODEL = CameraModel()
 DT = 1.0 / 30.0
 N_FRAMES = 16
 
 
-def intrinsics_from_model(m: CameraModel) -> CameraIntrinsics:
-    """The estimator's intrinsics from the simulator's camera model."""
-    return CameraIntrinsics(fx=m.fx, fy=m.fy, cx=m.cx, cy=m.cy, width=m.width, height=m.height,
-                            k1=m.k1, k2=m.k2, p1=m.p1, p2=m.p2)
+intrinsics_from_model = intrinsics_of
 
 
 def camera_pose(t: float) -> tuple[np.ndarray, np.ndarray]:
@@ -39,13 +35,7 @@ def relative_pose(k0: int, k1: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _render(room: str, n: int) -> list[np.ndarray]:
-    cid = p.connect(p.DIRECT)
-    try:
-        build_room(cid, room)
-        cam = RenderedCamera(cid, MODEL, RenderOptions(), seed=1)
-        return [cam.render(*camera_pose(k * DT))[0] for k in range(n)]
-    finally:
-        p.disconnect(cid)
+    return render_sequence(room, [camera_pose(k * DT) for k in range(n)], MODEL, seed=1)
 
 
 @pytest.fixture(scope="module")
