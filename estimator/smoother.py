@@ -35,6 +35,26 @@ V = lambda i: gtsam.symbol("v", i)  # noqa: E731  velocity key
 B = lambda i: gtsam.symbol("b", i)  # noqa: E731  bias key
 L = lambda j: gtsam.symbol("l", j)  # noqa: E731  landmark key of track id j
 
+class Recording:
+    """Everything the smoother was given (``options.record_graph``): the factors and initial values of every
+    update that succeeded, the time of each keyframe pose key, and the newest estimate of every key."""
+
+    def __init__(self) -> None:
+        self.graph = gtsam.NonlinearFactorGraph()
+        self.initial = gtsam.Values()
+        self.latest = gtsam.Values()
+        self.keyframe_t: dict[int, float] = {}  # pose key -> time [s]
+
+    def add(self, g: gtsam.NonlinearFactorGraph, vals: gtsam.Values, pose_t: dict[int, float]) -> None:
+        self.graph.push_back(g)
+        for k in vals.keys():  # after a reset a track id may be triangulated again: it is the same point
+            if not self.initial.exists(k):
+                self.initial.insert(k, vals.atPose3(k) if gtsam.Symbol(k).chr() == ord("x") else
+                                    vals.atConstantBias(k) if gtsam.Symbol(k).chr() == ord("b") else
+                                    vals.atVector(k) if gtsam.Symbol(k).chr() == ord("v") else vals.atPoint3(k))
+        self.keyframe_t.update(pose_t)
+
+
 class Smoother:
     """Feed :meth:`add_imu` with every IMU sample and :meth:`add_frame` with every camera frame (after
     :meth:`initialize`). Estimates are NavEstimate at the frame times: keyframes carry the smoother's state
@@ -77,6 +97,7 @@ class Smoother:
         self._last: NavEstimate | None = None  # newest keyframe estimate (the last good state)
         self._n_frames = 0
         self.t_frame = -math.inf
+        self.recorded: Recording | None = Recording() if o.record_graph else None
         self.health = {"tracks_used": 0, "landmarks_alive": 0, "resets": 0, "last_update_ms": 0.0,
                        "keyframes": 0, "imu_extrapolated": 0, "covariance_failures": 0,
                        "last_error": ""}
@@ -127,6 +148,8 @@ class Smoother:
         vals.insert(V(i), np.asarray(est.v_w, float))
         vals.insert(B(i), bias)
         self._smoother.update(g, vals, {X(i): est.t, V(i): est.t, B(i): est.t})
+        if self.recorded is not None:
+            self.recorded.add(g, vals, {X(i): est.t})
         self._tracks = {}
         self._lm_t = {}  # landmark (track id) -> its newest timestamp in the smoother [s]
         self._kf_t = {i: float(est.t)}
@@ -217,6 +240,8 @@ class Smoother:
         try:
             self._update(g, vals, stamps)
             est = self._read(i, t)
+            if self.recorded is not None:
+                self.recorded.add(g, vals, {X(i): t})
         except (RuntimeError, ValueError) as e:  # IndeterminateLinearSystemException and friends
             return self._reset(pred, i, f"{type(e).__name__}: {e}", t0)
         self._i = i
@@ -282,6 +307,8 @@ class Smoother:
     def _read(self, i: int, t: float) -> NavEstimate:
         s = self._smoother
         est = s.calculateEstimate()
+        if self.recorded is not None:
+            self.recorded.latest.insert_or_assign(est)
         for k in self._kf_t:
             if est.exists(X(k)):
                 self._kf_pose[k] = est.atPose3(X(k))

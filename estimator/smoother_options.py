@@ -88,3 +88,6 @@ class SmootherOptions:
     """iSAM2 relinearisation threshold."""
     covariance: bool = True
     """Compute the 9x9 marginal covariance of each keyframe estimate."""
+    record_graph: bool = False
+    """Keep every factor and initial value ever added (``Smoother.recorded``) and the newest estimate of every
+    key, for the batch reference (estimator/batch.py) on the identical graph. Memory grows with the run."""

@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 
 KINDS = ("natural", "stripes", "plain", "white")
-_VERSION = "1"  # bump when a generator changes, so stale caches are not reused
+_VERSION = "4"  # bump when a generator changes, so stale caches are not reused
 
 
 class TextureError(ValueError):
@@ -68,11 +68,12 @@ def _draw_wrapped_ellipses(img: np.ndarray, rng: np.random.Generator, count: int
 def _natural(rng: np.random.Generator, size: int) -> np.ndarray:
     """Stone/gravel-like texture, uint8 (size, size)."""
     s = size / 256.0
-    base = (_periodic_noise(rng, size, 6 * s, 128 * s, beta=0.8)
-            + 0.6 * _periodic_noise(rng, size, 3 * s, 12 * s, beta=0.5))
+    base = (_periodic_noise(rng, size, 10 * s, 128 * s, beta=0.8)
+            + 0.6 * _periodic_noise(rng, size, 10 * s, 24 * s, beta=0.5))
     img = np.clip(128 + 40 * base, 0, 255).astype(np.uint8)
-    _draw_wrapped_ellipses(img, rng, int(60), 6 * s, 18 * s, 0, 255)  # stones
-    _draw_wrapped_ellipses(img, rng, int(260), 2 * s, 5 * s, 0, 255)  # gravel
+    _draw_wrapped_ellipses(img, rng, int(70), 7 * s, 18 * s, 0, 255)  # stones
+    _draw_wrapped_ellipses(img, rng, int(200), 4 * s, 7 * s, 0, 255)  # gravel
+    img = cv2.GaussianBlur(img, (0, 0), 1.5 * s, borderType=cv2.BORDER_WRAP)
     img = cv2.equalizeHist(img)
     return img
 
