@@ -224,6 +224,9 @@ def epipolar_distance(xy0: np.ndarray, xy1: np.ndarray, R_c1c0: np.ndarray, t_c1
     return num / np.maximum(np.hypot(lines[:, 0], lines[:, 1]), 1e-300)
 
 
+_ORB_PATCH = 31  # ORB patch side [px]; the image is padded by it, so corners near the edge get a descriptor too
+
+
 class Frontend:
     """Visual front end for one camera; see the module docstring."""
 
@@ -240,6 +243,8 @@ class Frontend:
         self._criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, o.klt_iterations, o.klt_epsilon)
         w, h = intrinsics.width, intrinsics.height
         self._cell_w, self._cell_h = w / o.grid_cols, h / o.grid_rows
+        self._orb = cv2.ORB_create(edgeThreshold=_ORB_PATCH, patchSize=_ORB_PATCH)
+        self._desc: dict[int, np.ndarray] = {}  # track id -> ORB descriptor (32,) uint8, computed at its birth
 
     # public -----------------------------------------------------------------------------------------------
     @property
@@ -291,12 +296,30 @@ class Frontend:
         uv = np.concatenate([uv, new_uv.astype(np.float32)])
         xy = np.concatenate([xy, self.intrinsics.undistort(new_uv)])
         self._state = _State(t, pyramid, ids, uv, xy)
+        new_desc = self._describe(image, new_uv)
+        self._desc = {j: self._desc[j] for j in ids[:len(ids) - n_new].tolist()}
+        self._desc.update(zip(new_ids.tolist(), new_desc))
+        desc = np.stack([self._desc[j] for j in ids.tolist()]) if len(ids) else np.zeros((0, 32), np.uint8)
         stats["n_tracked"] = len(ids) - n_new
         stats["n_new"] = n_new
         stats["ms"] = (time.perf_counter() - start) * 1e3
-        return FeatureFrame(t=t, track_ids=ids.copy(), uv=uv.astype(np.float64), xy=xy.copy(), stats=stats)
+        return FeatureFrame(t=t, track_ids=ids.copy(), uv=uv.astype(np.float64), xy=xy.copy(), stats=stats,
+                            descriptors=desc)
 
     # steps ------------------------------------------------------------------------------------------------
+    def _describe(self, image: np.ndarray, uv: np.ndarray) -> np.ndarray:
+        """Upright ORB descriptors (M, 32) uint8 of new corners uv (M, 2) (the phone barely rolls, and an
+        upright descriptor is more distinctive)."""
+        if len(uv) == 0:
+            return np.zeros((0, 32), np.uint8)
+        m = _ORB_PATCH + 1
+        pad = cv2.copyMakeBorder(image, m, m, m, m, cv2.BORDER_REFLECT_101)
+        kps = [cv2.KeyPoint(float(x) + m, float(y) + m, _ORB_PATCH, 0.0) for x, y in uv]
+        kps_out, desc = self._orb.compute(pad, kps)
+        if desc is None or len(kps_out) != len(kps):
+            raise RuntimeError("ORB dropped a padded keypoint")  # cannot happen with the padding
+        return desc
+
     def _validate(self, t, image, R_c1c0) -> tuple[float, np.ndarray | None]:
         cam = self.intrinsics
         try:

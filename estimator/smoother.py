@@ -24,7 +24,8 @@ from collections import deque
 import gtsam
 import numpy as np
 
-from estimator.smoother_landmarks import Track, parallax_deg, reprojection_ok, triangulate
+from estimator.smoother_landmarks import Track, parallax_deg, reprojection_error, reprojection_ok, triangulate
+from estimator.smoother_map import LandmarkMap, point_information
 from estimator.smoother_options import PriorSigmas, SmootherError, SmootherOptions
 from estimator.types import FeatureFrame, ImuSample, NavEstimate
 
@@ -63,7 +64,8 @@ class Smoother:
     ``health`` (read it after each frame): tracks_used (landmark observations in the last keyframe),
     landmarks_alive (landmarks in the smoother observed within the window), resets (guarded-update restarts),
     last_update_ms (wall time of the last keyframe update, covariance included), keyframes, imu_extrapolated
-    (frames that ran ahead of the IMU, last sample held), covariance_failures, last_error (the GTSAM message of
+    (frames that ran ahead of the IMU, last sample held), covariance_failures, gated (observations the innovation
+    gate dropped), last_error (the GTSAM message of
     the last reset).
     """
 
@@ -91,6 +93,9 @@ class Smoother:
         self._smoother: gtsam.IncrementalFixedLagSmoother | None = None
         self._tracks: dict[int, Track] = {}
         self._lm_t: dict[int, float] = {}
+        self._lm_p: dict[int, np.ndarray] = {}  # newest estimates of the landmarks in the smoother
+        self._lm_meta: dict[int, dict] = {}  # landmark -> descriptor, map id, information, keyframes seen
+        self.map = LandmarkMap(o.reid_radius, o.reid_max_hamming, o.reid_ratio, o.map_max_points)
         self._kf_t: dict[int, float] = {}  # keyframe index -> time, inside the window
         self._kf_pose: dict[int, gtsam.Pose3] = {}  # current estimates of the window's body poses
         self._i = -1  # newest keyframe index
@@ -99,7 +104,8 @@ class Smoother:
         self.t_frame = -math.inf
         self.recorded: Recording | None = Recording() if o.record_graph else None
         self.health = {"tracks_used": 0, "landmarks_alive": 0, "resets": 0, "last_update_ms": 0.0,
-                       "keyframes": 0, "imu_extrapolated": 0, "covariance_failures": 0,
+                       "keyframes": 0, "imu_extrapolated": 0, "covariance_failures": 0, "gated": 0,
+                       "map_points": 0, "reidentified": 0, "reidentified_total": 0,
                        "last_error": ""}
 
     # ------------------------------------------------------------------------------------------------ input
@@ -152,6 +158,9 @@ class Smoother:
             self.recorded.add(g, vals, {X(i): est.t})
         self._tracks = {}
         self._lm_t = {}  # landmark (track id) -> its newest timestamp in the smoother [s]
+        self._lm_p = {}
+        self._lm_meta = {}
+        self.map.bound.clear()
         self._kf_t = {i: float(est.t)}
         self._kf_pose = {i: pose}
         self._i = i
@@ -188,7 +197,8 @@ class Smoother:
         pim = self._preintegrate(self._last.t, frame.t)
         if (self._n_frames - 1) % self.options.keyframe_every:
             return self._predict(pim, frame.t)
-        return self._keyframe(frame.t, ids, xy, pim)
+        desc = frame.descriptors if self.options.landmark_map else None
+        return self._keyframe(frame.t, ids, xy, pim, desc)
 
     def _preintegrate(self, t0: float, t1: float) -> gtsam.PreintegratedCombinedMeasurements:
         """Preintegrate the IMU over (t0, t1] from the last estimate's bias (the last sample is held past the
@@ -216,7 +226,7 @@ class Smoother:
         nav = pim.predict(gtsam.NavState(gtsam.Rot3(e.R_wb), e.p_w, e.v_w), bias)
         return NavEstimate(float(t), nav.attitude().matrix(), nav.position(), nav.velocity(), e.b_a, e.b_g)
 
-    def _keyframe(self, t: float, ids: np.ndarray, xy: np.ndarray, pim) -> NavEstimate:
+    def _keyframe(self, t: float, ids: np.ndarray, xy: np.ndarray, pim, desc: np.ndarray | None) -> NavEstimate:
         o = self.options
         t0 = time.perf_counter()
         i0, i = self._i, self._i + 1
@@ -236,7 +246,7 @@ class Smoother:
             self._kf_pose.pop(k, None)
         self._kf_t[i] = t
         self._kf_pose[i] = pose_pred
-        used = self._vision_factors(i, ids, xy, g, vals, stamps)
+        used = self._vision_factors(i, ids, xy, desc, g, vals, stamps)
         try:
             self._update(g, vals, stamps)
             est = self._read(i, t)
@@ -248,15 +258,19 @@ class Smoother:
         self._last = est
         h = self.health
         h["tracks_used"] = used
+        for j in [j for j, tl in self._lm_t.items() if tl < t - o.window_s]:  # marginalised by this update
+            self._retire(j, t)
+        h["map_points"] = len(self.map)
         self._lm_t = {j: tl for j, tl in self._lm_t.items() if tl >= t - o.window_s}
+        self._lm_p = {j: p for j, p in self._lm_p.items() if j in self._lm_t}
         h["landmarks_alive"] = len(self._lm_t)  # in the smoother, observed now or within the window
         h["keyframes"] += 1
         h["last_update_ms"] = 1e3 * (time.perf_counter() - t0)
         return est
 
-    def _vision_factors(self, i: int, ids, xy, g, vals, stamps) -> int:
-        """Add the frame's observations: factors for landmarks in the graph, triangulation of ready tracks.
-        Returns the number of tracks that got a factor."""
+    def _vision_factors(self, i: int, ids, xy, desc, g, vals, stamps) -> int:
+        """Add the frame's observations: factors for landmarks in the graph, re-identification of new tracks
+        against the map, triangulation of ready tracks. Returns the number of tracks that got a factor."""
         o = self.options
         tracks = {}
         used = 0
@@ -268,14 +282,42 @@ class Smoother:
                 cams[k] = (c.rotation().matrix(), c.translation())
             return cams[k]
 
-        for j, m in zip(ids.tolist(), xy):
+        gate = o.gate_sigmas * o.pixel_sigma
+        reid = self._reidentify(ids, xy, desc, cam(i))
+        self.health["reidentified"] = len(reid)
+        self.health["reidentified_total"] += len(reid)
+        for row, (j, m) in enumerate(zip(ids.tolist(), xy)):
             tr = self._tracks.get(j) or Track()
+            tracks[j] = tr
+            if desc is not None and tr.descriptor is None:
+                tr.descriptor = desc[row]
+            if tr.rejected:
+                continue
+            if tr.in_graph and j in self._lm_p and reprojection_error(self._lm_p[j], *cam(i), m) > gate:
+                tr.rejected = True
+                self.health["gated"] += 1
+                continue
             tr.obs = [(k, q) for k, q in tr.obs if k in self._kf_t]
             tr.obs.append((i, m))
-            tracks[j] = tr
             if tr.in_graph:
                 g.add(self._proj(m, i, j))
+                self._observed(j, i, cam)
                 stamps[L(j)] = self._lm_t[j] = self._kf_t[i]
+                used += 1
+                continue
+            if row in reid:
+                mp = self.map.points[reid[row]]
+                self.map.bound[reid[row]] = j
+                vals.insert(L(j), mp.p_w)
+                self._lm_p[j] = mp.p_w
+                self._lm_meta[j] = {"desc": tr.descriptor, "mid": reid[row], "info": np.zeros((3, 3)), "n": 0}
+                g.add(gtsam.PriorFactorPoint3(L(j), mp.p_w, gtsam.noiseModel.Gaussian.Covariance(mp.cov_w)))
+                for k, q in tr.obs:
+                    if reprojection_error(mp.p_w, *cam(k), q) <= gate:
+                        g.add(self._proj(q, k, j))
+                        self._observed(j, k, cam)
+                stamps[L(j)] = self._lm_t[j] = self._kf_t[i]
+                tr.in_graph = True
                 used += 1
                 continue
             if len(tr.obs) < 2 or used >= o.max_landmarks_per_frame:
@@ -292,14 +334,58 @@ class Smoother:
                 tr.obs = tr.obs[1:]  # drop the oldest; it may be the bad one
                 continue
             vals.insert(L(j), p_w)
+            self._lm_p[j] = p_w
+            self._lm_meta[j] = {"desc": tr.descriptor, "mid": None, "info": np.zeros((3, 3)), "n": 0}
             for k, q in tr.obs:
                 g.add(self._proj(q, k, j))
+                self._observed(j, k, cam)
             stamps[L(j)] = self._lm_t[j] = self._kf_t[i]
             tr.in_graph = True
             used += 1
         # tracks that ended: their landmarks stay until marginalised by the lag
         self._tracks = tracks
         return used
+
+    def _observed(self, j: int, k: int, cam) -> None:
+        """Book one observation of landmark j from keyframe k (for its map covariance)."""
+        meta = self._lm_meta[j]
+        meta["info"] += point_information(self._lm_p[j], *cam(k), self.options.pixel_sigma)
+        meta["n"] += 1
+
+    def _reidentify(self, ids, xy, desc, cam_i) -> dict[int, int]:
+        """Rows of the frame whose (new) track is re-identified with a free map point -> map id."""
+        if desc is None or not len(self.map):
+            return {}
+        rows = [r for r, j in enumerate(ids.tolist())
+                if not ((tr := self._tracks.get(j)) is not None and (tr.in_graph or tr.rejected))]
+        if not rows:
+            return {}
+        o = self.options
+        found = self.map.match(cam_i[0], cam_i[1], xy[rows], desc[rows], o.min_depth, o.max_depth)
+        return {rows[r]: mid for r, mid in found}
+
+    def _retire(self, j: int, t: float) -> None:
+        """Landmark j leaves the window: keep it in the map (or refresh its map point) if well observed."""
+        o = self.options
+        meta = self._lm_meta.pop(j, None)
+        p_w = self._lm_p.get(j)
+        if meta is None or p_w is None:
+            return
+        mid = meta["mid"]
+        if mid is not None:  # a re-identified point: its estimate already fused the map prior
+            prior_info = np.linalg.inv(self.map.points[mid].cov_w) if mid in self.map.points else np.zeros((3, 3))
+            cov = np.linalg.inv(meta["info"] + prior_info + 1e-9 * np.eye(3))
+        else:
+            if meta["n"] < o.map_min_keyframes or meta["desc"] is None:
+                return
+            cov = np.linalg.inv(meta["info"] + 1e-9 * np.eye(3))
+            e = self._last
+            if e is not None and e.cov is not None:  # where the window's poses were, relative to the world
+                cov = cov + e.R_wb @ e.cov[3:6, 3:6] @ e.R_wb.T
+        cov = cov + o.map_min_sigma ** 2 * np.eye(3)
+        if mid is None and np.sqrt(np.max(np.linalg.eigvalsh(cov))) > o.map_max_sigma:
+            return
+        self.map.keep(j if mid is None else mid, p_w, cov, meta["desc"], t)
 
     def _proj(self, m: np.ndarray, k: int, j: int) -> gtsam.GenericProjectionFactorCal3_S2:
         return gtsam.GenericProjectionFactorCal3_S2(m, self._pix_noise, X(k), L(j), self._K, self._body_P_cam)
@@ -312,6 +398,9 @@ class Smoother:
         for k in self._kf_t:
             if est.exists(X(k)):
                 self._kf_pose[k] = est.atPose3(X(k))
+        for j in self._lm_t:
+            if est.exists(L(j)):
+                self._lm_p[j] = est.atPoint3(L(j))
         pose, v, b = est.atPose3(X(i)), est.atVector(V(i)), est.atConstantBias(B(i))
         cov = self._covariance(i, pose) if self.options.covariance else None
         return NavEstimate(float(t), pose.rotation().matrix(), pose.translation(), np.asarray(v, float),

@@ -18,6 +18,10 @@ class Track:
 
     obs: list[tuple[int, np.ndarray]] = field(default_factory=list)
     in_graph: bool = False
+    descriptor: np.ndarray | None = None
+    """Appearance descriptor (32,) uint8 from the front end, if it gives one."""
+    rejected: bool = False
+    """An observation failed the innovation gate: the track left its point; it is ignored from then on."""
 
 
 def bearing_w(R_wc: np.ndarray, xy: np.ndarray) -> np.ndarray:
@@ -30,6 +34,15 @@ def parallax_deg(R_wc0: np.ndarray, xy0: np.ndarray, R_wc1: np.ndarray, xy1: np.
     """Angle between the two world rays of a track [deg] (rotation-compensated parallax)."""
     c = float(np.clip(bearing_w(R_wc0, xy0) @ bearing_w(R_wc1, xy1), -1.0, 1.0))
     return float(np.degrees(np.arccos(c)))
+
+
+def reprojection_error(p_w: np.ndarray, R_wc: np.ndarray, p_wc: np.ndarray, xy: np.ndarray) -> float:
+    """Distance (normalised units) between the projection of p_w (3,) and the observation xy (2,); inf behind
+    the camera."""
+    q = R_wc.T @ (p_w - p_wc)
+    if q[2] <= 1e-6:
+        return float("inf")
+    return float(np.hypot(q[0] / q[2] - xy[0], q[1] / q[2] - xy[1]))
 
 
 def triangulate(R_wc: list[np.ndarray], p_wc: list[np.ndarray], xy: list[np.ndarray]) -> np.ndarray:

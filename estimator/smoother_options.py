@@ -68,6 +68,10 @@ class SmootherOptions:
     poorly triangulated points in and diverged with 0.5 px noise, measured)."""
     max_reprojection_sigmas: float = 6.0
     """A triangulated point must reproject within this many pixel sigmas in every observation."""
+    gate_sigmas: float = 6.0
+    """Innovation gate: an observation of a landmark whose predicted reprojection misses it by more than this
+    many pixel sigmas is dropped and its track ignored from then on (KLT tracks that slip off their point at
+    the end of their life otherwise pull the landmark and the poses)."""
     min_depth: float = 0.15
     """Nearest accepted landmark depth [m]."""
     max_depth: float = 20.0
@@ -75,6 +79,24 @@ class SmootherOptions:
     max_landmarks_per_frame: int = 50
     """New landmarks are triangulated only while the frame has fewer landmark observations than this (older
     tracks first): the lever on the update and covariance cost."""
+    landmark_map: bool = True
+    """Keep landmarks that leave the window in a map and re-identify returning points against it
+    (estimator/smoother_map.py; needs descriptors in the frames, else it is idle)."""
+    reid_radius: float = 10.0 / 228.5
+    """Re-identification search radius around a map point's predicted projection (normalised units) [-]."""
+    reid_max_hamming: int = 64
+    """Largest descriptor Hamming distance (of 256 bits) of a re-identification."""
+    reid_ratio: float = 0.8
+    """The best candidate's distance must be below this times the second best's."""
+    map_min_keyframes: int = 3
+    """A landmark enters the map only if it was observed in at least this many keyframes."""
+    map_max_sigma: float = 0.05
+    """... and its largest position standard deviation is below this [m]."""
+    map_min_sigma: float = 0.003
+    """Floor on a map point's position standard deviation per axis [m] (repeated returns cannot shrink it to
+    nothing: the map ignores its correlations with the poses)."""
+    map_max_points: int = 5000
+    """Most map points; the one that left longest ago makes room."""
     max_imu_extrapolation_s: float = 0.05
     """A frame may be this far ahead of the newest IMU sample (the last sample is held) [s]."""
     T_bc: np.ndarray = field(default_factory=_default_T_bc)

@@ -25,12 +25,19 @@ class FeatureFrame:
     stats: dict = field(default_factory=dict)
     """Front-end bookkeeping for this frame: n_tracked, n_new, n_fb_rejected, n_ransac_rejected,
     ransac_ran (bool), ms (processing time [ms]) and a few more, see ``estimator.frontend``."""
+    descriptors: np.ndarray | None = None
+    """Optional binary appearance descriptors (N, 32) uint8 (256 bits, e.g. ORB), one per track, constant over
+    the track's life: the smoother re-identifies returning points against its landmark map with them."""
 
     def __post_init__(self) -> None:
         n = len(self.track_ids)
         if self.uv.shape != (n, 2) or self.xy.shape != (n, 2):
             raise ValueError(f"FeatureFrame: track_ids {self.track_ids.shape}, uv {self.uv.shape} and "
                              f"xy {self.xy.shape} must be (N,), (N, 2), (N, 2)")
+        d = self.descriptors
+        if d is not None and (not isinstance(d, np.ndarray) or d.dtype != np.uint8 or d.shape != (n, 32)):
+            raise ValueError(f"FeatureFrame: descriptors must be uint8 with shape ({n}, 32), got "
+                             f"{getattr(d, 'dtype', type(d))} {getattr(d, 'shape', '')}")
 
     def __len__(self) -> int:
         return len(self.track_ids)

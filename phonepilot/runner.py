@@ -59,6 +59,8 @@ class FlightResult:
     sim_duration_s: float
     wall_s: float
     stats: dict = field(default_factory=dict)
+    estimator: dict | None = None
+    """The state source's ``records()`` (VIO keyframe estimates, timings, health), None for the truth."""
 
 
 GRAVITY_W = np.array([0.0, 0.0, GRAVITY])
@@ -131,7 +133,8 @@ class LockstepFlight:
         ep = self.autopilot.endpoint
         return FlightResult(log.as_arrays(self.vicon), PHASES, completed, crashed, reason, self.vehicle.t, wall,
                             {"mavlink_bad_packets": ep.bad_packets, "mavlink_received": ep.received,
-                             "camera_frames": n_frames})
+                             "camera_frames": n_frames},
+                            self.state_source.records() if hasattr(self.state_source, "records") else None)
 
     def _loop(self, n_steps: int, T: float, progress) -> tuple[FlightLog, bool, str, int]:
         log = FlightLog()

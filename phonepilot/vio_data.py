@@ -32,7 +32,8 @@ def fly(ideal: bool, duration: float, seed: int = 0, speed: float = 0.9) -> dict
         log = flight.run(duration=duration).log
     finally:
         flight.close()
-    frames = [FeatureFrame(o.t_capture, o.track_ids, o.uv, model.pixels_to_normalised(o.uv)) for o in obs]
+    frames = [FeatureFrame(o.t_capture, o.track_ids, o.uv, model.pixels_to_normalised(o.uv), descriptors=o.descriptors)
+              for o in obs]
     imu = [ImuSample(float(t), a, g) for t, a, g in zip(log["t"], log["imu_accel_b"], log["imu_gyro_b"])]
     return {"log": log, "frames": frames, "imu": imu}
 

@@ -26,13 +26,15 @@ class CameraObservation:
     """Feature observations of one frame (sim side; the estimator has its own types).
 
     t_capture [s]; track_ids (N,) int64; uv (N, 2) float64 distorted pixels; landmark_index (N,) int64 into
-    RoomInfo.landmarks_w (ground-truth association, for debugging only).
+    RoomInfo.landmarks_w (ground-truth association, for debugging only); descriptors (N, 32) uint8: each
+    track's appearance descriptor (256 bits), drawn when the track starts (see LandmarkCameraOptions).
     """
 
     t_capture: float
     track_ids: np.ndarray
     uv: np.ndarray
     landmark_index: np.ndarray
+    descriptors: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.track_ids.shape[0])
@@ -56,6 +58,11 @@ class LandmarkCameraOptions:
     """A ray that hits within this distance of the landmark counts as seeing it [m] [0.03]."""
     max_features: int | None = None
     """Cap on features per frame; existing tracks are kept first, new ones are drawn at random [None: no cap]."""
+    descriptor_bit_flip: float = 0.1
+    """Appearance model: every landmark has a random 256-bit descriptor; a track's descriptor is that code with
+    each bit flipped with this probability when the track starts (a real descriptor changes with the view:
+    ORB's Hamming distance between two views of one point is typically 10-30 % of the bits, of two different
+    points about 50 %) [0.1]."""
 
 
 class LandmarkCamera:
@@ -75,6 +82,10 @@ class LandmarkCamera:
         self._landmarks_p = room.landmarks_w @ D  # pybullet coordinates (D symmetric)
         self._active: dict[int, int] = {}  # landmark index -> track id, for the previous frame
         self._next_id = 0
+        n = len(room.landmarks_w)
+        code_rng = np.random.default_rng(np.random.SeedSequence([0 if seed is None else int(seed), 31]))
+        self._codes = code_rng.integers(0, 256, (n, 32), dtype=np.uint8)
+        self._track_desc: dict[int, np.ndarray] = {}  # track id -> its descriptor, while it is active
 
     def reset_tracks(self) -> None:
         """Forget all tracks (the next frame starts fresh ids)."""
@@ -143,17 +154,24 @@ class LandmarkCamera:
             idx, uv, old = idx[sel], uv[sel], old[sel]
         active: dict[int, int] = {}
         ids = np.empty(idx.size, dtype=np.int64)
+        desc = np.empty((idx.size, 32), np.uint8)
+        track_desc: dict[int, np.ndarray] = {}
         for k, (i, was) in enumerate(zip(idx.tolist(), old.tolist())):
             if was:
                 ids[k] = self._active[i]
+                d = self._track_desc[int(ids[k])]
             else:
                 ids[k] = self._next_id
                 self._next_id += 1
+                flips = np.packbits(self.rng.random(256) < o.descriptor_bit_flip)
+                d = self._codes[i] ^ flips
             active[i] = int(ids[k])
+            track_desc[int(ids[k])] = desc[k] = d
         self._active = active
+        self._track_desc = track_desc
         order = np.argsort(ids, kind="stable")
         return CameraObservation(float(t_capture), ids[order], np.ascontiguousarray(uv[order], dtype=np.float64),
-                                 idx[order].astype(np.int64))
+                                 idx[order].astype(np.int64), desc[order])
 
 
 def _segments_hit_boxes(p0: np.ndarray, p1: np.ndarray, boxes, pad: float) -> np.ndarray:
