@@ -301,5 +301,15 @@ class MissionBuilder:
         self._append("land", self._vertical(target, o.land_limits, duration, end_v=v_td))
         return self._append("land", Ramp(self._p, v_td, self._yaw, o.flare_height / o.touchdown_speed))
 
+    def touchdown(self) -> "MissionBuilder":
+        """Straight down at options.touchdown_speed to ground_z (from below the flare height, e.g. a failsafe
+        close to the floor)."""
+        o = self.options
+        h = o.ground_z - self._p[2]
+        if h <= 1e-3:
+            raise TrajectoryError("touchdown: already on the floor")
+        return self._append("land", Ramp(self._p, np.array([0.0, 0.0, o.touchdown_speed]), self._yaw,
+                                         h / o.touchdown_speed))
+
     def build(self, name: str = "", metadata: Optional[dict] = None) -> Mission:
         return Mission(list(self._pieces), name, metadata)

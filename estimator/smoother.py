@@ -45,9 +45,12 @@ class Recording:
         self.initial = gtsam.Values()
         self.latest = gtsam.Values()
         self.keyframe_t: dict[int, float] = {}  # pose key -> time [s]
+        self.same_point: dict[int, int] = {}  # re-identified landmark key -> the key of the map point's landmark
 
-    def add(self, g: gtsam.NonlinearFactorGraph, vals: gtsam.Values, pose_t: dict[int, float]) -> None:
+    def add(self, g: gtsam.NonlinearFactorGraph, vals: gtsam.Values, pose_t: dict[int, float],
+            same_point: dict[int, int] | None = None) -> None:
         self.graph.push_back(g)
+        self.same_point.update(same_point or {})
         for k in vals.keys():  # after a reset a track id may be triangulated again: it is the same point
             if not self.initial.exists(k):
                 self.initial.insert(k, vals.atPose3(k) if gtsam.Symbol(k).chr() == ord("x") else
@@ -95,6 +98,7 @@ class Smoother:
         self._lm_t: dict[int, float] = {}
         self._lm_p: dict[int, np.ndarray] = {}  # newest estimates of the landmarks in the smoother
         self._lm_meta: dict[int, dict] = {}  # landmark -> descriptor, map id, information, keyframes seen
+        self._reid_now: dict[int, int] = {}
         self.map = LandmarkMap(o.reid_radius, o.reid_max_hamming, o.reid_ratio, o.map_max_points)
         self._kf_t: dict[int, float] = {}  # keyframe index -> time, inside the window
         self._kf_pose: dict[int, gtsam.Pose3] = {}  # current estimates of the window's body poses
@@ -251,7 +255,7 @@ class Smoother:
             self._update(g, vals, stamps)
             est = self._read(i, t)
             if self.recorded is not None:
-                self.recorded.add(g, vals, {X(i): t})
+                self.recorded.add(g, vals, {X(i): t}, {L(j): L(mid) for j, mid in self._reid_now.items()})
         except (RuntimeError, ValueError) as e:  # IndeterminateLinearSystemException and friends
             return self._reset(pred, i, f"{type(e).__name__}: {e}", t0)
         self._i = i
@@ -284,6 +288,7 @@ class Smoother:
 
         gate = o.gate_sigmas * o.pixel_sigma
         reid = self._reidentify(ids, xy, desc, cam(i))
+        self._reid_now = {}  # track id -> map id, re-identified in this keyframe
         self.health["reidentified"] = len(reid)
         self.health["reidentified_total"] += len(reid)
         for row, (j, m) in enumerate(zip(ids.tolist(), xy)):
@@ -308,10 +313,12 @@ class Smoother:
             if row in reid:
                 mp = self.map.points[reid[row]]
                 self.map.bound[reid[row]] = j
+                self._reid_now[j] = reid[row]
                 vals.insert(L(j), mp.p_w)
                 self._lm_p[j] = mp.p_w
                 self._lm_meta[j] = {"desc": tr.descriptor, "mid": reid[row], "info": np.zeros((3, 3)), "n": 0}
-                g.add(gtsam.PriorFactorPoint3(L(j), mp.p_w, gtsam.noiseModel.Gaussian.Covariance(mp.cov_w)))
+                g.add(gtsam.PriorFactorPoint3(L(j), mp.p_w, gtsam.noiseModel.Gaussian.Covariance(
+                    o.map_prior_inflation * mp.cov_w)))
                 for k, q in tr.obs:
                     if reprojection_error(mp.p_w, *cam(k), q) <= gate:
                         g.add(self._proj(q, k, j))
@@ -373,8 +380,12 @@ class Smoother:
             return
         mid = meta["mid"]
         if mid is not None:  # a re-identified point: its estimate already fused the map prior
-            prior_info = np.linalg.inv(self.map.points[mid].cov_w) if mid in self.map.points else np.zeros((3, 3))
-            cov = np.linalg.inv(meta["info"] + prior_info + 1e-9 * np.eye(3))
+            if mid not in self.map.points:
+                self.map.release(mid)
+                return
+            # the map ignores its correlation with the poses, so a return must not shrink the point's covariance
+            # (repeated returns would count the same information again and again): it keeps its first one
+            cov = self.map.points[mid].cov_w
         else:
             if meta["n"] < o.map_min_keyframes or meta["desc"] is None:
                 return
@@ -382,7 +393,7 @@ class Smoother:
             e = self._last
             if e is not None and e.cov is not None:  # where the window's poses were, relative to the world
                 cov = cov + e.R_wb @ e.cov[3:6, 3:6] @ e.R_wb.T
-        cov = cov + o.map_min_sigma ** 2 * np.eye(3)
+            cov = cov + o.map_min_sigma ** 2 * np.eye(3)
         if mid is None and np.sqrt(np.max(np.linalg.eigvalsh(cov))) > o.map_max_sigma:
             return
         self.map.keep(j if mid is None else mid, p_w, cov, meta["desc"], t)

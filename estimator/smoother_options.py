@@ -95,6 +95,9 @@ class SmootherOptions:
     map_min_sigma: float = 0.003
     """Floor on a map point's position standard deviation per axis [m] (repeated returns cannot shrink it to
     nothing: the map ignores its correlations with the poses)."""
+    map_prior_inflation: float = 4.0
+    """A re-identified landmark's prior is the map point's covariance times this (the map drops the point's
+    correlations with the poses it came from, so the prior would be overconfident as it stands)."""
     map_max_points: int = 5000
     """Most map points; the one that left longest ago makes room."""
     max_imu_extrapolation_s: float = 0.05

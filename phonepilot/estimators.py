@@ -5,16 +5,18 @@ the controller's StateEstimate at each control step.
 """
 from __future__ import annotations
 
-import numpy as np
-
+import time
 from collections import deque
+
+import numpy as np
 
 from control import so3
 from control.params import GRAVITY
 from estimator.front import PreintegrationFront
-from estimator.frontend import Frontend
+from estimator.frontend import CameraIntrinsics, Frontend, FrontendOptions
 from estimator.smoother import Smoother, SmootherOptions
 from estimator.types import FeatureFrame, ImuSample, NavEstimate
+from phonepilot.failsafe import DivergenceMonitor, FailsafeOptions
 from phonepilot.phone import StateEstimate
 from phonepilot.vio_data import intrinsics_of
 
@@ -29,13 +31,22 @@ class SmootherStateSource:
     which go through the OpenCV front end with the gyro's rotation between frames as its prior."""
 
     def __init__(self, initial: NavEstimate, camera_model, options: SmootherOptions = SmootherOptions(),
-                 start_time: float = 0.0, images: bool = False):
-        """images: frames are rendered images (through the front end, with a gyro prior) rather than the
-        landmark camera's tracks."""
+                 start_time: float = 0.0, images: bool = False, frontend_options: FrontendOptions | None = None,
+                 failsafe: FailsafeOptions = FailsafeOptions()):
+        """camera_model: the simulator's CameraModel, or (a dataset's camera) an estimator CameraIntrinsics,
+        whose rotation in the body is then options.T_bc's. images: frames are rendered images (through the
+        front end, with a gyro prior) rather than the landmark camera's tracks. frontend_options: the front
+        end's (default FrontendOptions()). failsafe: thresholds of the divergence checks (``diverged``)."""
         self.model = camera_model
         self.images = images
-        self.frontend = Frontend(intrinsics_of(camera_model)) if images else None
-        self._R_bc = np.asarray(camera_model.R_bc, float)
+        if isinstance(camera_model, CameraIntrinsics):
+            intrinsics, R_bc = camera_model, np.asarray(options.T_bc, float)[:3, :3]
+            self._to_normalised = camera_model.undistort
+        else:
+            intrinsics, R_bc = intrinsics_of(camera_model), camera_model.R_bc
+            self._to_normalised = camera_model.pixels_to_normalised
+        self.frontend = Frontend(intrinsics, frontend_options or FrontendOptions()) if images else None
+        self._R_bc = np.asarray(R_bc, float)
         self._gyro_R = deque(maxlen=64)  # (t, R_b0b): the gyro-integrated attitude, for the front end's prior
         self._R_acc = np.eye(3)
         self._t_prev_imu = initial.t
@@ -47,6 +58,17 @@ class SmootherStateSource:
         self._static: list = []
         self._keyframes = 0
         self.latest: NavEstimate | None = None
+        self.failsafe_options = failsafe
+        self.monitor: DivergenceMonitor | None = None  # from the smoother's start
+        self.vio_estimates: list[NavEstimate] = []  # the smoother's keyframe states (with covariance)
+        self.timing: dict[str, list[float]] = {"frontend_ms": [], "backend_keyframe_ms": [],
+                                               "backend_frame_ms": [], "front_us": []}
+
+    def records(self) -> dict:
+        """What the run keeps of the estimator: keyframe estimates, per-call timings (wall clock), health, and
+        the smoother's whole graph (``Recording``, None unless options.record_graph)."""
+        return {"vio": list(self.vio_estimates), "timing": {k: list(v) for k, v in self.timing.items()},
+                "health": dict(self.smoother.health), "recording": self.smoother.recorded}
 
     def on_imu(self, s: ImuSample) -> StateEstimate:
         if not self.smoother.initialized:
@@ -62,6 +84,7 @@ class SmootherStateSource:
                 b_a = acc - i.R_wb.T @ np.array([0.0, 0.0, -GRAVITY])
             self._initial = NavEstimate(s.t, i.R_wb, i.p_w, i.v_w, b_a, b_g)
             self.smoother.initialize(self._initial)
+            self.monitor = DivergenceMonitor(s.t, self.failsafe_options)
             self._t_prev_imu = s.t
             self.front.add_imu(s)
             est = self.front.set_anchor(self._initial)
@@ -75,9 +98,17 @@ class SmootherStateSource:
             self.front.add_imu(s)
             est = self.front.set_anchor(self._initial)
         else:
+            t0 = time.perf_counter()
             est = self.front.add_imu(s)
+            self.timing["front_us"].append(1e6 * (time.perf_counter() - t0))
         self.latest = est
+        self.monitor.check(s.t, est.p_w, est.v_w)
         return StateEstimate(est.t, est.p_w, est.v_w, est.R_wb, None)
+
+    @property
+    def diverged(self) -> str | None:
+        """Why the estimate is not to be trusted any more (the first failed health check), or None."""
+        return None if self.monitor is None else self.monitor.reason
 
     def _gyro_attitude_at(self, t: float) -> np.ndarray:
         best = self._gyro_R[0][1] if self._gyro_R else np.eye(3)
@@ -100,11 +131,19 @@ class SmootherStateSource:
                 prior = self._R_bc.T @ R_b0b1.T @ self._R_bc
             self._R_at_prev_frame = R_now
             ff = self.frontend.process(frame.t_capture, gray, prior)
+            self.timing["frontend_ms"].append(float(ff.stats.get("ms", float("nan"))))
         else:  # the landmark camera's tracks
             uv = np.asarray(frame.uv, float)
-            ff = FeatureFrame(frame.t_capture, np.asarray(frame.track_ids), uv, self.model.pixels_to_normalised(uv))
+            ff = FeatureFrame(frame.t_capture, np.asarray(frame.track_ids), uv, self._to_normalised(uv),
+                              descriptors=getattr(frame, "descriptors", None))
+        t0 = time.perf_counter()
         est = self.smoother.add_frame(ff)
+        self.timing["backend_frame_ms"].append(1e3 * (time.perf_counter() - t0))
         kf = self.smoother.health.get("keyframes", 0)
         if est is not None and kf != self._keyframes:  # a new keyframe estimate: re-anchor the front
             self._keyframes = kf
+            self.timing["backend_keyframe_ms"].append(float(self.smoother.health["last_update_ms"]))
+            self.vio_estimates.append(est)
+            h = self.smoother.health
+            self.monitor.on_keyframe(est.t, h["tracks_used"], h["resets"], est.cov)
             self.front.set_anchor(est)

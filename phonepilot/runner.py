@@ -17,6 +17,9 @@ from control.params import GRAVITY, QuadrotorParams
 from estimator.types import ImuSample as EstImuSample
 from estimator.types import NavEstimate
 from evaluation.trajectory import rots_to_quats
+from control.planner import MissionOptions
+from phonepilot.experiments import GROUND_Z
+from phonepilot.failsafe import hold_and_land
 from phonepilot.phone import Phone, StateEstimate
 from phonepilot.seeds import sensor_rng
 from sim.autopilot import Autopilot, AutopilotOptions
@@ -59,6 +62,8 @@ class FlightResult:
     sim_duration_s: float
     wall_s: float
     stats: dict = field(default_factory=dict)
+    failsafe: str = ""
+    """Why the divergence failsafe took over (it held, then landed), or "" if it never did."""
     estimator: dict | None = None
     """The state source's ``records()`` (VIO keyframe estimates, timings, health), None for the truth."""
 
@@ -93,6 +98,7 @@ class LockstepFlight:
         self.mission = mission
         self.params = params
         self.on_frame = on_frame
+        self.failsafe = ""
         self.dt = 1.0 / physics_hz
         self.camera = None
         self.client = new_physics_client(self.dt)
@@ -129,11 +135,11 @@ class LockstepFlight:
         finally:
             self._close_camera()
         wall = time.perf_counter() - wall0
-        completed = (not crashed) and n_steps * self.dt >= self.mission.duration - 1e-6
+        completed = (not crashed) and not self.failsafe and n_steps * self.dt >= self.mission.duration - 1e-6
         ep = self.autopilot.endpoint
         return FlightResult(log.as_arrays(self.vicon), PHASES, completed, crashed, reason, self.vehicle.t, wall,
                             {"mavlink_bad_packets": ep.bad_packets, "mavlink_received": ep.received,
-                             "camera_frames": n_frames},
+                             "camera_frames": n_frames}, self.failsafe,
                             self.state_source.records() if hasattr(self.state_source, "records") else None)
 
     def _loop(self, n_steps: int, T: float, progress) -> tuple[FlightLog, bool, str, int]:
@@ -173,6 +179,9 @@ class LockstepFlight:
                     est = StateEstimate(t, state.p_w, state.v_w, state.R_wb, state.a_w)
                 else:
                     est = self.state_source.on_imu(EstImuSample(t, imu.accel_b, imu.gyro_b))
+                    if not self.failsafe and getattr(self.state_source, "diverged", None):
+                        self.failsafe = f"{self.state_source.diverged} at t = {t:.2f} s"
+                        phone.mission = hold_and_land(t, est.p_w, est.R_wb, MissionOptions(ground_z=GROUND_Z))
                 d, cmd, phase = phone.step(est)
                 self._log(log, t, state, imu, est, d, cmd, phase)
                 if progress is not None and k % (ctrl_every * 200) == 0:
