@@ -384,8 +384,12 @@ class Smoother:
                 self.map.release(mid)
                 return
             # the map ignores its correlation with the poses, so a return must not shrink the point's covariance
-            # (repeated returns would count the same information again and again): it keeps its first one
+            # (repeated returns would count the same information again and again): it keeps its first one, and
+            # unless options.map_refresh its first position too (the map, not the drifting window, is the anchor)
             cov = self.map.points[mid].cov_w
+            if not o.map_refresh:
+                self.map.release(mid)
+                return
         else:
             if meta["n"] < o.map_min_keyframes or meta["desc"] is None:
                 return

@@ -79,9 +79,13 @@ class SmootherOptions:
     max_landmarks_per_frame: int = 50
     """New landmarks are triangulated only while the frame has fewer landmark observations than this (older
     tracks first): the lever on the update and covariance cost."""
-    landmark_map: bool = True
+    landmark_map: bool = False
     """Keep landmarks that leave the window in a map and re-identify returning points against it
-    (estimator/smoother_map.py; needs descriptors in the frames, else it is idle)."""
+    (estimator/smoother_map.py; needs descriptors in the frames, else it is idle). Off by default, measured:
+    on the landmark camera it bounds the slow figure-8's drift (0.5 m/s: 19/14/17 -> 8/7/16 mm) but the map
+    priors ignore their correlation with the poses and the covariance turns overconfident (10-seed position
+    NEES 2.9 without, 15 with); with the rendered camera ORB re-identifies few returning points (views of one
+    point differ by ~100 of 256 bits) and it gains little (0.9 m/s: 14/15/7 -> 10/14/5 mm, 0.5 m/s: none)."""
     reid_radius: float = 10.0 / 228.5
     """Re-identification search radius around a map point's predicted projection (normalised units) [-]."""
     reid_max_hamming: int = 64
@@ -98,6 +102,9 @@ class SmootherOptions:
     map_prior_inflation: float = 4.0
     """A re-identified landmark's prior is the map point's covariance times this (the map drops the point's
     correlations with the poses it came from, so the prior would be overconfident as it stands)."""
+    map_refresh: bool = False
+    """When a re-identified landmark leaves the window again, move its map point to the new estimate (else the
+    map point keeps the position it was first made with, which bounds the drift best)."""
     map_max_points: int = 5000
     """Most map points; the one that left longest ago makes room."""
     max_imu_extrapolation_s: float = 0.05

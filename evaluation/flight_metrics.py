@@ -3,7 +3,8 @@
 - :func:`tracking_metrics` -> ``"tracking"``: how well the true vehicle followed the setpoint,
 - :func:`step_metrics` -> ``"step"``: rise time and overshoot of the step experiment,
 - :func:`estimation_metrics` -> one entry of ``"estimation"``: an estimate against the ground truth, in the
-  paper's terms (per-axis RMSE / STD of position and velocity, Psi RMSE / STD).
+  paper's terms (per-axis RMSE / STD of position and velocity, Psi RMSE / STD), ATE and position NEES,
+- :func:`timing_metrics` -> ``"timing"``: medians and 99th percentiles of the estimator's per-call times.
 
 Values are plain floats (or None) so that the dicts serialise to JSON as they are.
 """
@@ -124,16 +125,67 @@ def step_metrics(t: np.ndarray, p_w: np.ndarray, step_times: Sequence[float], st
     return {"rise_time_s": rise, "overshoot": over}
 
 
-def estimation_metrics(gt: PoseTrajectory, est: PoseTrajectory) -> dict[str, Any]:
-    """One ``"estimation"`` entry: an estimate against the ground truth, no alignment (both in W).
+def position_covariance_world(R_wb: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """Position covariances rotated into W: P_w = R_wb P_b R_wb^T, (N, 3, 3).
+
+    R_wb (N, 3, 3) the estimate's attitudes; cov (N, 9, 9) ordered [rotation (body), position (body frame, as
+    GTSAM's Pose3, whose retraction moves p by R_wb dp), velocity] as ``estimator.types.NavEstimate.cov``.
+    Rows of cov that are all NaN (a sample without covariance) stay NaN.
+    """
+    R = np.asarray(R_wb, dtype=float)
+    C = np.asarray(cov, dtype=float)
+    if R.ndim != 3 or R.shape[1:] != (3, 3):
+        raise MetricsError(f"R_wb must have shape (N, 3, 3), got {R.shape}")
+    if C.shape != (R.shape[0], 9, 9):
+        raise MetricsError(f"cov must have shape ({R.shape[0]}, 9, 9), got {C.shape}")
+    P_b = C[:, 3:6, 3:6]
+    return np.einsum("nij,njk,nlk->nil", R, P_b, R)
+
+
+def nees(err: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """Normalised estimation error squared e^T P^-1 e per sample, (N, 3) x (N, 3, 3) -> (N,).
+
+    For errors drawn from N(0, P) it is chi-square distributed with 3 degrees of freedom (mean 3). Every P must
+    be symmetric positive definite (checked with a Cholesky factorisation)."""
+    e = np.asarray(err, dtype=float)
+    P = np.asarray(P, dtype=float)
+    if e.ndim != 2 or e.shape[1] != 3 or P.shape != (e.shape[0], 3, 3):
+        raise MetricsError(f"NEES needs errors (N, 3) and covariances (N, 3, 3), got {e.shape} and {P.shape}")
+    if not (np.all(np.isfinite(e)) and np.all(np.isfinite(P))):
+        raise MetricsError("NEES input contains non-finite values")
+    Ps = 0.5 * (P + np.swapaxes(P, 1, 2))
+    try:
+        Lc = np.linalg.cholesky(Ps)
+    except np.linalg.LinAlgError:
+        raise MetricsError("a position covariance is not positive definite") from None
+    y = np.linalg.solve(Lc, e[:, :, None])[:, :, 0]  # L y = e  ->  e^T P^-1 e = |y|^2
+    return np.sum(y * y, axis=1)
+
+
+def estimation_metrics(gt: PoseTrajectory, est: PoseTrajectory, position_cov_w: np.ndarray | None = None,
+                       nees_reference: PoseTrajectory | None = None) -> dict[str, Any]:
+    """One ``"estimation"`` entry: an estimate against the ground truth, no alignment (both in W, whose frame
+    is fixed at take-off, as the paper does).
 
     The ground truth is interpolated at the estimate's times (estimate samples outside its span are
-    dropped). Returns {"n_samples", "position_rmse_m": {"x","y","z","norm"}, "position_std_m":
-    {"x","y","z"}, "velocity_rmse_mps", "velocity_std_mps" (None when either lacks velocity), "psi_rmse",
-    "psi_std" (Psi(R_est, R_gt), dimensionless), "angle_rmse_deg", "angle_std_deg"}.
+    dropped). position_cov_w (N, 3, 3), one per estimate sample, is the position covariance in W (see
+    :func:`position_covariance_world`); samples without one are all-NaN. The NEES is computed against
+    ``nees_reference`` (default gt): pass the simulator's true trajectory, since the motion capture's own
+    noise is no part of the estimator's covariance.
+
+    Returns {"n_samples", "position_rmse_m": {"x","y","z","norm"}, "position_std_m": {"x","y","z"},
+    "velocity_rmse_mps": {"x","y","z","norm"}, "velocity_std_mps" (both None when either lacks velocity),
+    "orientation_psi_rmse", "orientation_psi_std" (Psi(R_est, R_gt) = 0.5 tr(I - R_gt^T R_est),
+    dimensionless), "orientation_rms_deg", "orientation_std_deg" (geodesic angle error), "ate_m" (RMS of
+    |p_est - p_gt|, no alignment), "nees_position_mean" (mean position NEES over the samples with a
+    covariance, None without any), "nees_samples"}. STD is the error's standard deviation (population).
     """
     if len(gt) < 2 or len(est) == 0:
         raise MetricsError(f"need >= 2 ground-truth and >= 1 estimate samples, got {len(gt)} and {len(est)}")
+    if position_cov_w is not None:
+        position_cov_w = np.asarray(position_cov_w, dtype=float)
+        if position_cov_w.shape != (len(est), 3, 3):
+            raise MetricsError(f"position_cov_w must have shape ({len(est)}, 3, 3), got {position_cov_w.shape}")
     keep = (est.t >= gt.t[0]) & (est.t <= gt.t[-1])
     if not np.any(keep):
         raise MetricsError(f"estimate times [{est.t[0]}, {est.t[-1]}] do not overlap the ground truth's "
@@ -150,5 +202,43 @@ def estimation_metrics(gt: PoseTrajectory, est: PoseTrajectory) -> dict[str, Any
     R_e, R_g = e.R_wb, ref.R_wb
     ps = error_stats(psi_errors(R_e, R_g))
     an = error_stats(angle_errors_deg(R_e, R_g))
-    out.update(psi_rmse=ps.rmse, psi_std=ps.std, angle_rmse_deg=an.rmse, angle_std_deg=an.std)
+    out.update(orientation_psi_rmse=ps.rmse, orientation_psi_std=ps.std, orientation_rms_deg=an.rmse,
+               orientation_std_deg=an.std, ate_m=pos.rmse_norm, nees_position_mean=None, nees_samples=0)
+    if position_cov_w is not None:
+        P = position_cov_w[keep]
+        has = np.all(np.isfinite(P.reshape(len(P), -1)), axis=1)
+        if np.any(has):
+            p_ref = ref.p_w[has] if nees_reference is None else _reference_at(nees_reference, e.t[has]).p_w
+            out["nees_position_mean"] = float(np.mean(nees(e.p_w[has] - p_ref, P[has])))
+            out["nees_samples"] = int(np.count_nonzero(has))
+    return out
+
+
+def _reference_at(ref: PoseTrajectory, t: np.ndarray) -> PoseTrajectory:
+    if t[0] < ref.t[0] or t[-1] > ref.t[-1]:
+        raise MetricsError(f"the NEES reference [{ref.t[0]}, {ref.t[-1]}] does not cover the estimate's "
+                           f"times [{t[0]}, {t[-1]}]")
+    return interpolate(ref, t)
+
+
+def percentile_stats(x: Sequence[float]) -> dict[str, float | None]:
+    """{"median", "p99"} of a series (finite values only; None for an empty one)."""
+    a = np.asarray(list(x), dtype=float)
+    a = a[np.isfinite(a)]
+    if a.size == 0:
+        return {"median": None, "p99": None}
+    return {"median": float(np.median(a)), "p99": float(np.percentile(a, 99))}
+
+
+def timing_metrics(timing: dict[str, Sequence[float]]) -> dict[str, Any]:
+    """The ``"timing"`` block from the estimator's per-call wall times: {"frontend_ms", "backend_keyframe_ms",
+    "front_us"} each {"median", "p99"} (None when a series is empty, e.g. no front end with the landmark
+    camera), "backend_ms_per_frame_mean" (mean of "backend_frame_ms", every camera frame's smoother call),
+    and the sample counts "n": {series: count}."""
+    out: dict[str, Any] = {k: percentile_stats(timing.get(k, ())) for k in
+                           ("frontend_ms", "backend_keyframe_ms", "front_us")}
+    per_frame = np.asarray(list(timing.get("backend_frame_ms", ())), dtype=float)
+    per_frame = per_frame[np.isfinite(per_frame)]
+    out["backend_ms_per_frame_mean"] = float(np.mean(per_frame)) if per_frame.size else None
+    out["n"] = {k: len(v) for k, v in timing.items()}
     return out

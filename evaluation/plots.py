@@ -31,14 +31,25 @@ def png_data_uri(png: bytes) -> str:
     return "data:image/png;base64," + base64.b64encode(png).decode("ascii")
 
 
-Series = tuple[np.ndarray, np.ndarray, str, str]  # (t (M,), values (M, 3), label, colour)
+Series = tuple  # (t (M,), values (M, 3), label, colour[, marker]): with a marker, points without a line
+
+
+def _plot_series(ax, s: Series, i: int) -> None:
+    te, ve, label, colour = s[:4]
+    marker = s[4] if len(s) > 4 else None
+    if marker:
+        ax.plot(te, ve[:, i], linestyle="none", marker=marker, ms=2.5, color=colour, alpha=0.8, label=label,
+                zorder=4)
+    else:
+        ax.plot(te, ve[:, i], color=colour, lw=0.8, alpha=0.8, label=label, zorder=2)
 
 
 def per_axis(t: np.ndarray, true: np.ndarray, desired: np.ndarray | None, extra: Sequence[Series],
              quantity: str, unit: str) -> Figure:
     """Three stacked panels x, y, z against time: truth, desired (dashed) and any estimate series.
 
-    t (N,) [s]; true, desired (N, 3); ``extra`` = (t_k, values_k (M, 3), label, colour) tuples.
+    t (N,) [s]; true, desired (N, 3); ``extra`` = (t_k, values_k (M, 3), label, colour[, marker]) tuples
+    (with a marker, e.g. ".", the samples are drawn as points: the VIO keyframes).
     """
     fig = Figure(figsize=(9, 6.5))
     axs = fig.subplots(3, 1, sharex=True)
@@ -46,8 +57,8 @@ def per_axis(t: np.ndarray, true: np.ndarray, desired: np.ndarray | None, extra:
         if desired is not None:
             ax.plot(t, desired[:, i], "--", color=SETPOINT, lw=1.0, label="desired")
         ax.plot(t, true[:, i], color=TRUE, lw=1.2, label="truth", zorder=3)
-        for te, ve, label, colour in extra:
-            ax.plot(te, ve[:, i], color=colour, lw=0.8, alpha=0.8, label=label, zorder=2)
+        for s in extra:
+            _plot_series(ax, s, i)
         ax.set_ylabel(f"{quantity} {AXES[i]} [{unit}]" + (" (NED, down)" if i == 2 else ""))
         if i == 2:
             ax.invert_yaxis()
@@ -55,6 +66,36 @@ def per_axis(t: np.ndarray, true: np.ndarray, desired: np.ndarray | None, extra:
     axs[0].legend(loc="upper right", fontsize=8, ncol=4)
     axs[-1].set_xlabel("time [s]")
     fig.suptitle(f"{quantity} per axis")
+    return fig
+
+
+def error_per_axis(series: Sequence[Series], quantity: str, unit: str,
+                   band: tuple[np.ndarray, np.ndarray, str] | None = None,
+                   span: tuple[float, float] | None = None) -> Figure:
+    """Estimate errors against the ground truth per axis: three stacked panels of (t, error (M, 3), label,
+    colour[, marker]) series, optionally a +-band (t (K,), half-width (K, 3), label) shaded around zero (e.g.
+    3 sigma of the VIO covariance) and the span (t0, t1) [s] the metrics cover marked by vertical lines."""
+    fig = Figure(figsize=(9, 6.5))
+    axs = fig.subplots(3, 1, sharex=True)
+    for i, ax in enumerate(axs):
+        if band is not None:
+            tb, hw, label = band
+            ax.fill_between(tb, -hw[:, i], hw[:, i], color=VIO, alpha=0.12, lw=0, label=label, zorder=1)
+        ax.axhline(0.0, color="0.5", lw=0.6)
+        for s in series:
+            _plot_series(ax, s, i)
+        if span is not None:
+            for tv in span:
+                ax.axvline(tv, color="0.4", lw=0.8, ls=":")
+            inside = [np.abs(s[1][(s[0] >= span[0]) & (s[0] <= span[1]), i]) for s in series]
+            top = max((float(np.max(a)) for a in inside if a.size), default=0.0)
+            if top > 0.0:  # scaled to the evaluated span: a take-off or landing transient does not flatten it
+                ax.set_ylim(-1.3 * top, 1.3 * top)
+        ax.set_ylabel(f"{quantity} error {AXES[i]} [{unit}]")
+        ax.grid(True, alpha=0.3)
+    axs[0].legend(loc="upper right", fontsize=8, ncol=4)
+    axs[-1].set_xlabel("time [s]")
+    fig.suptitle(f"{quantity} estimate error per axis (estimate - ground truth)")
     return fig
 
 

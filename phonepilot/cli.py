@@ -1,4 +1,4 @@
-"""The ``phonepilot`` command line: fly, report, design."""
+"""The ``phonepilot`` command line: fly, estimate, report, design."""
 from __future__ import annotations
 
 import argparse
@@ -36,6 +36,19 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also write the flight as an EuRoC ASL folder (images, IMU, ground truth, calibration)")
     f.add_argument("--quiet", action="store_true", help="no progress or summary")
 
+    e = sub.add_parser("estimate", help="run the VIO offline on an EuRoC ASL folder; write TUM trajectories "
+                                        "and metrics")
+    e.add_argument("--dataset", type=Path, required=True, metavar="DIR",
+                   help="the EuRoC ASL folder (holding mav0/, or mav0 itself), e.g. a --export-dataset folder")
+    e.add_argument("--out", type=Path, help="output folder to create (default runs/estimate-<dataset name>)")
+    e.add_argument("--seed", type=int, default=0, help="seed of the front end's RANSAC sampling (default 0)")
+    e.add_argument("--start-time", type=float, metavar="S",
+                   help="start S seconds after the first IMU sample, the IMU before it being at rest (default: "
+                        "the end of the initial rest found in the IMU, else the first image)")
+    e.add_argument("--latency", type=float, default=0.0, metavar="S",
+                   help="frame processing latency to replay [s] (default 0; 0.02 replays a phonepilot flight)")
+    e.add_argument("--quiet", action="store_true", help="no progress or summary")
+
     r = sub.add_parser("report", help="rebuild report.html from a run folder")
     r.add_argument("run_dir", type=Path)
 
@@ -71,6 +84,11 @@ def main(argv: list[str] | None = None) -> int:
             out = args.out if args.out is not None else _default_out(config)
             metrics = fly(config, out, args.rerun, quiet=args.quiet, export_dir=args.export_dataset)
             return 0 if metrics["completed"] else 3
+        if args.command == "estimate":
+            from phonepilot.estimate import EstimateOptions, estimate
+            options = EstimateOptions(start_time=args.start_time, latency_s=args.latency, seed=args.seed)
+            estimate(args.dataset, args.out, options, quiet=args.quiet)
+            return 0
         if args.command == "report":
             from evaluation.report import write_report
             print(write_report(args.run_dir))

@@ -30,7 +30,7 @@ class FlightConfig:
     ces use it; step (raw setpoint jumps) does not."""
     estimator: str = "truth"
     """Where the controller's state comes from: truth (the simulator's state) or smoother (the GTSAM VIO
-    smoother at keyframes plus the 200 Hz preintegration front; for now with the landmark camera only)."""
+    smoother at keyframes plus the 200 Hz preintegration front)."""
     camera: str = "render"
     """render (pybullet images, distorted) or landmarks (projected landmark map, fast)."""
     seed: int = 0
@@ -57,9 +57,6 @@ class FlightConfig:
         choice("experiment", EXPERIMENTS)
         choice("estimator", ESTIMATORS)
         choice("camera", CAMERAS)
-        if self.estimator == "smoother" and self.camera != "landmarks":
-            raise ConfigError("estimator smoother flies with the landmark camera for now (--camera landmarks); "
-                              "the rendered-camera VIO path is not accurate yet (issue 3)")
         s = self.speed
         if isinstance(s, bool) or not isinstance(s, (int, float)) or not math.isfinite(s) or not 0.0 < s <= MAX_SPEED:
             raise ConfigError(f"speed must be in (0, {MAX_SPEED:g}] m/s, got {s!r}")

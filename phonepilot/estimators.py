@@ -145,5 +145,7 @@ class SmootherStateSource:
             self.timing["backend_keyframe_ms"].append(float(self.smoother.health["last_update_ms"]))
             self.vio_estimates.append(est)
             h = self.smoother.health
-            self.monitor.on_keyframe(est.t, h["tracks_used"], h["resets"], est.cov)
+            # "seeing" counts the frame's tracks: on the pad and in the vertical take-off nothing has the
+            # parallax to become a landmark yet, and the vehicle is not blind for that
+            self.monitor.on_keyframe(est.t, len(ff), h["resets"], est.cov)
             self.front.set_anchor(est)

@@ -2,7 +2,7 @@
 rest of the flight when they fail.
 
 The checks read the smoother's health after every frame and the clock at every IMU sample: the estimator is
-diverged when no keyframe has used enough landmark observations for ``max_blind_s`` (a camera blackout of up to
+diverged when no keyframe has seen enough feature tracks for ``max_blind_s`` (a camera blackout of up to
 1 s is ridden out on the IMU), when its position standard deviation exceeds ``max_position_sigma_m``, when it
 reset too often, or when its state is not finite or faster than any flight. Then the phone holds where it
 believes it is for ``hold_s`` and lands there, and the run reports the reason.
@@ -24,9 +24,9 @@ class FailsafeOptions:
     """Thresholds of the divergence checks (defaults in brackets)."""
 
     max_blind_s: float = 1.5
-    """Longest time without a keyframe that used at least ``min_tracks`` landmark observations [s] [1.5]."""
+    """Longest time without a keyframe whose frame held at least ``min_tracks`` feature tracks [s] [1.5]."""
     min_tracks: int = 5
-    """Fewest landmark observations for a keyframe to count as seeing [5]."""
+    """Fewest feature tracks for a keyframe to count as seeing [5]."""
     max_position_sigma_m: float = 0.3
     """Largest position standard deviation (the covariance's largest axis) [m] [0.3]."""
     max_resets: int = 3
@@ -40,7 +40,7 @@ class FailsafeOptions:
 
 
 class DivergenceMonitor:
-    """Feed :meth:`on_keyframe` with each keyframe (t, tracks used, estimate) and :meth:`check` with the time
+    """Feed :meth:`on_keyframe` with each keyframe (t, feature tracks in its frame, resets, covariance) and :meth:`check` with the time
     and the 200 Hz estimate; ``reason`` is None while healthy, then the first failed check (it latches)."""
 
     def __init__(self, t_start: float, options: FailsafeOptions = FailsafeOptions()):
@@ -74,8 +74,7 @@ class DivergenceMonitor:
             elif float(np.linalg.norm(v_w)) > o.max_speed_mps:
                 self.reason = f"estimated speed {float(np.linalg.norm(v_w)):.1f} m/s above {o.max_speed_mps:g} m/s"
             elif t - self.t_seen > o.max_blind_s:
-                self.reason = (f"no keyframe with {o.min_tracks} or more landmark observations for "
-                               f"{t - self.t_seen:.1f} s")
+                self.reason = f"no keyframe with {o.min_tracks} or more feature tracks for {t - self.t_seen:.1f} s"
         return self.reason
 
 

@@ -14,9 +14,10 @@ import numpy as np
 
 from control.params import QuadrotorParams
 from evaluation.atomic import atomic_write_text
-from evaluation.flight_metrics import estimation_metrics, step_metrics, tracking_metrics
+from evaluation.flight_metrics import (estimation_metrics, position_covariance_world, step_metrics,
+                                       timing_metrics, tracking_metrics)
 from evaluation.report import format_summary_table, write_report
-from evaluation.trajectory import PoseTrajectory, write_tum
+from evaluation.trajectory import PoseTrajectory, rots_to_quats, write_tum
 from phonepilot.config import FlightConfig
 from phonepilot.experiments import build_mission
 from phonepilot.run_folder import OutputError, check_can_create, staged_folder
@@ -41,9 +42,11 @@ def _camera_factory(config: FlightConfig, model: CameraModel):
 
 
 def run_flight(config: FlightConfig, progress: Callable[[float, float], None] | None = None,
-               recorder: Callable | None = None):
+               recorder: Callable | None = None, record_graph: bool = True):
     """Fly the configured mission in lockstep. Returns (mission, result, images kept for the recording, room,
-    camera model). recorder(frame, t_available), if given, sees every camera frame too."""
+    camera model). recorder(frame, t_available), if given, sees every camera frame too. record_graph: the
+    smoother keeps its whole graph (for the batch reference of :func:`compute_metrics`; memory grows with the
+    run)."""
     config.validate()
     mission = build_mission(config)
     model = CameraModel()
@@ -59,8 +62,10 @@ def run_flight(config: FlightConfig, progress: Callable[[float, float], None] | 
 
     state_source = None
     if config.estimator == "smoother":
+        from estimator.smoother import SmootherOptions
         from phonepilot.estimators import SmootherStateSource
         state_source = partial(SmootherStateSource, camera_model=model,
+                               options=SmootherOptions(record_graph=record_graph),
                                start_time=mission.phase_window("takeoff")[0], images=config.camera == "render")
     flight = LockstepFlight(
         mission, config.seed, params=params,
@@ -76,15 +81,89 @@ def run_flight(config: FlightConfig, progress: Callable[[float, float], None] | 
     return mission, result, images, room, model
 
 
+def _vio_estimates(result) -> list:
+    """The flight's keyframe NavEstimates (result.estimator["vio"]), strictly increasing in time."""
+    out, t_last = [], -math.inf
+    for e in (result.estimator or {}).get("vio") or []:
+        if e.t > t_last:
+            out.append(e)
+            t_last = e.t
+    return out
+
+
+def vio_arrays(result) -> dict[str, np.ndarray] | None:
+    """The smoother's keyframe estimates of a flight as arrays (None without any): vio_t (K,) [s], vio_p_w,
+    vio_v_w (K, 3), vio_q_wxyz (K, 4), vio_b_a, vio_b_g (K, 3), vio_cov (K, 9, 9) ordered [rotation (body),
+    position (body), velocity (body)] as estimator.types.NavEstimate (NaN where the smoother had none).
+    Keyframes are kept in strictly increasing time."""
+    out = _vio_estimates(result)
+    if not out:
+        return None
+    nan9 = np.full((9, 9), np.nan)
+    return {"vio_t": np.array([e.t for e in out], float), "vio_p_w": np.array([e.p_w for e in out], float),
+            "vio_v_w": np.array([e.v_w for e in out], float),
+            "vio_q_wxyz": rots_to_quats(np.array([e.R_wb for e in out], float)),
+            "vio_b_a": np.array([e.b_a for e in out], float), "vio_b_g": np.array([e.b_g for e in out], float),
+            "vio_cov": np.array([nan9 if e.cov is None else np.asarray(e.cov, float) for e in out])}
+
+
+def _vio_metrics(vio: dict, t_lo: float, t_hi: float, gt: PoseTrajectory,
+                 truth: PoseTrajectory) -> dict | None:
+    """The "vio" block: keyframe estimates inside [t_lo, t_hi] (the tracking phase) against the Vicon; the
+    NEES (position covariance rotated into W) against the simulator's truth."""
+    sel = (vio["vio_t"] >= t_lo) & (vio["vio_t"] <= t_hi)
+    if not np.any(sel):
+        return None
+    est = PoseTrajectory(vio["vio_t"][sel], vio["vio_p_w"][sel], vio["vio_q_wxyz"][sel], vio["vio_v_w"][sel])
+    P_w = position_covariance_world(est.R_wb, vio["vio_cov"][sel])
+    return estimation_metrics(gt, est, P_w, nees_reference=truth)
+
+
+def _batch_metrics(result, t_lo: float, t_hi: float, gt: PoseTrajectory, truth: PoseTrajectory):
+    """Batch reference (estimator/batch.py) on the recorded graph: (batch ATE [m] against the Vicon at the
+    tracking-phase keyframes, as estimation.vio.ate_m; detail block with the ATEs against the truth), or
+    (None, reason) without a recording."""
+    recording = (result.estimator or {}).get("recording")
+    if recording is None:
+        return None, {"error": "no recorded graph (run_flight(record_graph=False))"}
+    from estimator.batch import BatchError, batch_ate, optimize_batch
+    fixed = [e for e in _vio_estimates(result) if t_lo <= e.t <= t_hi]  # the online keyframe estimates
+    t0 = time.perf_counter()
+    try:
+        res = optimize_batch(recording)
+        wall = time.perf_counter() - t0
+        vicon = batch_ate(recording, gt.t, gt.p_w, fixed_lag=fixed, batch=res)
+        true = batch_ate(recording, truth.t, truth.p_w, fixed_lag=fixed, batch=res)
+    except BatchError as e:
+        return None, {"error": str(e)}
+    return vicon["batch_ate_m"], {
+        "keyframes": vicon["keyframes"], "fixed_lag_ate_m": vicon["fixed_lag_ate_m"],
+        "fixed_lag_ate_true_m": true["fixed_lag_ate_m"], "batch_ate_true_m": true["batch_ate_m"],
+        "iterations": res.iterations, "error_before": res.error_before, "error_after": res.error_after,
+        "wall_s": wall}
+
+
+def _status(result) -> str:
+    """complete, crashed: why, failsafe: why (the divergence failsafe held, then landed), or incomplete."""
+    if result.completed:
+        return "complete"
+    if result.crashed:
+        return f"crashed: {result.crash_reason}"
+    if getattr(result, "failsafe", ""):
+        return f"failsafe: {result.failsafe}"
+    return "incomplete"
+
+
 def compute_metrics(config: FlightConfig, mission, result) -> dict:
+    """metrics.json of a flight (see README): tracking, step, and for a VIO flight the estimation block
+    (keyframe estimates "vio", the controller's 200 Hz state "control", the batch reference) and timing."""
     L = result.log
     mask = L["phase"] == PHASES.index("track")  # take-off, hover before/after and landing excluded
     m = {"schema_version": SCHEMA_VERSION, "experiment": config.experiment,
          "speed": config.speed if config.experiment != "step" else None,
          "estimator": config.estimator, "camera": config.camera, "seed": config.seed,
          "completed": bool(result.completed), "crashed": bool(result.crashed),
-         "status": "complete" if result.completed else (
-             f"crashed: {result.crash_reason}" if result.crashed else "incomplete"),
+         "status": _status(result), "failsafe": getattr(result, "failsafe", "") or None,
          "sim_duration_s": float(result.sim_duration_s), "wall_s": float(result.wall_s),
          "realtime_factor": float(result.sim_duration_s / result.wall_s) if result.wall_s > 0 else None,
          "link": result.stats}
@@ -92,8 +171,19 @@ def compute_metrics(config: FlightConfig, mission, result) -> dict:
         m["tracking"] = tracking_metrics(L["t"], L["p_w"], L["v_w"], L["q_wxyz"], L["p_d"], L["v_d"], mask)
     if config.estimator != "truth" and mask.any():
         gt = PoseTrajectory(L["t"], L["vicon_p"], L["vicon_q"], L["v_w"])
+        truth = PoseTrajectory(L["t"], L["p_w"], L["q_wxyz"], L["v_w"])
         est = PoseTrajectory(L["t"][mask], L["p_est"][mask], L["q_est"][mask], L["v_est"][mask])
-        m["estimation"] = {"control": estimation_metrics(gt, est)}  # the 200 Hz state the controller flew on
+        t_lo, t_hi = float(L["t"][mask][0]), float(L["t"][mask][-1])
+        vio = vio_arrays(result)
+        block: dict = {"vio": None, "control": estimation_metrics(gt, est),  # the 200 Hz state flown on
+                       "batch_ate_m": None, "batch": None}
+        if vio is not None:
+            block["vio"] = _vio_metrics(vio, t_lo, t_hi, gt, truth)
+            if block["vio"] is not None:
+                block["batch_ate_m"], block["batch"] = _batch_metrics(result, t_lo, t_hi, gt, truth)
+        m["estimation"] = block
+    if result.estimator is not None and "timing" in result.estimator:
+        m["timing"] = timing_metrics(result.estimator["timing"])
     if config.experiment == "step" and result.completed:
         md = mission.metadata
         # the last step's window ends with the tracking phase, not with the landing
@@ -122,12 +212,17 @@ def write_run_folder(out: Path, config: FlightConfig, mission, result, images, r
         write_tum(tmp / "groundtruth.tum", gt, header="Vicon ground truth, NED world, 200 Hz")
         write_tum(tmp / "truth.tum", truth, header="simulator true pose, NED world, 200 Hz")
         write_tum(tmp / "setpoint.tum", sp, header="desired position, commanded attitude, NED world")
+        vio = vio_arrays(result)
         if config.estimator != "truth":
             ctl = PoseTrajectory(L["t"], L["p_est"], L["q_est"], L["v_est"])
             write_tum(tmp / "estimate_control.tum", ctl, header=f"{config.estimator}: the 200 Hz state the "
                       "controller flew on, NED world")
+        if vio is not None:
+            write_tum(tmp / "estimate_vio.tum", PoseTrajectory(vio["vio_t"], vio["vio_p_w"], vio["vio_q_wxyz"]),
+                      header=f"{config.estimator}: the smoother's keyframe estimates (whole flight), NED world")
         est_keys = ("p_est", "v_est", "q_est")  # on true state these equal the truth: leave them out
         arrays = {k: v for k, v in L.items() if config.estimator != "truth" or k not in est_keys}
+        arrays.update(vio or {})  # keyframe rows: their own length, vio_t
         np.savez_compressed(tmp / "flight.npz", phase_names=np.array(PHASES), **arrays)
         atomic_write_text(tmp / "metrics.json", json.dumps(metrics, indent=2, default=_json_default) + "\n")
         write_report(tmp)
@@ -146,7 +241,7 @@ def write_run_folder(out: Path, config: FlightConfig, mission, result, images, r
 
 
 RUN_FOLDER_FILES = ("config.json", "metrics.json", "groundtruth.tum", "truth.tum", "setpoint.tum",
-                    "flight.npz", "report.html")
+                    "estimate_control.tum", "estimate_vio.tum", "flight.npz", "report.html")
 
 
 def _write_recording(path: Path, L: dict, images, room, model) -> None:

@@ -52,7 +52,7 @@ def data():
 
 @pytest.fixture(scope="module")
 def flown(data):
-    sm, kfs, links = run(data, Smoother(SmootherOptions(record_graph=True)))
+    sm, kfs, links = run(data, Smoother(SmootherOptions(record_graph=True, landmark_map=True)))
     assert sm.health["resets"] == 0
     return sm, kfs, links
 
@@ -129,7 +129,7 @@ def test_a_recording_with_a_guarded_reset(data, monkeypatch):
         real(self, g, vals, stamps)
 
     monkeypatch.setattr(Smoother, "_update", flaky)
-    sm, kfs, links = run(data, Smoother(SmootherOptions(record_graph=True)), t_end=12.0)
+    sm, kfs, links = run(data, Smoother(SmootherOptions(record_graph=True, landmark_map=True)), t_end=12.0)
     assert sm.health["resets"] == 1
     res = optimize_batch(sm.recorded, same_point=links)
     assert res.keyframes == sm.health["keyframes"] + sm.health["resets"] + 1
@@ -179,7 +179,7 @@ def test_reidentified_landmarks_are_merged(flown, batch):
     becomes the landmark it re-identifies (no key left, its projection factors moved)."""
     rec, links = flown[0].recorded, flown[2]
     n_priors = sum(1 for n in range(rec.graph.size()) if isinstance(rec.graph.at(n), gtsam.PriorFactorPoint3))
-    assert n_priors == len(links) and batch.merged == len(links) and batch.map_priors == 0
+    assert len(links) > 0 and n_priors == len(links) and batch.merged == len(links) and batch.map_priors == 0
     assert not set(links) & set(batch.graph.keyVector())
     def n_proj(g):
         return sum(1 for n in range(g.size()) if isinstance(g.at(n), gtsam.GenericProjectionFactorCal3_S2))

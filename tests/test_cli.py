@@ -63,7 +63,6 @@ def test_existing_out_folder_is_not_overwritten(tmp_path):
     ({"motor_lag": "no"}, "motor_lag must be true or false"),
     ({"seed": True}, "seed must be a non-negative integer"),
     ({"speed": "2"}, "speed must be in"),
-    ({"estimator": "smoother", "camera": "render"}, "landmark camera for now"),
 ])
 def test_bad_config_values_are_refused_before_flying(tmp_path, bad, words):
     cfg = tmp_path / "c.json"
@@ -122,6 +121,8 @@ def test_fly_then_report_end_to_end(tmp_path):
         assert (out / name).is_file(), name
     m = json.loads((out / "metrics.json").read_text())
     assert m["status"] == "complete" and m["seed"] == 7 and m["speed"] == 2.3
+    assert "estimation" not in m and "timing" not in m  # a truth run: nothing estimated
+    assert not (out / "estimate_vio.tum").exists() and not (out / "estimate_control.tum").exists()
     assert "pos RMSE" in r.stdout
     assert (out / "flight.rrd").stat().st_size > 1000
     assert oct((out / "metrics.json").stat().st_mode & 0o777) != "0o600"

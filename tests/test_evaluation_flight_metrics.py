@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from control import so3
-from evaluation.flight_metrics import estimation_metrics, step_metrics, tilt_deg, tracking_metrics
+from evaluation.flight_metrics import (estimation_metrics, nees, percentile_stats, position_covariance_world,
+                                       step_metrics, tilt_deg, timing_metrics, tracking_metrics)
 from evaluation.metrics import MetricsError
 from evaluation.trajectory import PoseTrajectory, rots_to_quats
 
@@ -124,7 +125,135 @@ def test_estimation_metrics_known_offsets() -> None:
     assert m["position_rmse_m"]["z"] == pytest.approx(0.02, abs=1e-6)
     assert m["position_std_m"]["x"] == pytest.approx(0.0, abs=1e-6)
     assert m["velocity_rmse_mps"]["y"] == pytest.approx(0.05, abs=1e-4)
-    assert m["psi_rmse"] == pytest.approx(1 - math.cos(0.02), rel=1e-4)
-    assert m["angle_rmse_deg"] == pytest.approx(math.degrees(0.02), rel=1e-4)
+    assert m["orientation_psi_rmse"] == pytest.approx(1 - math.cos(0.02), rel=1e-4)
+    assert m["orientation_psi_std"] == pytest.approx(0.0, abs=1e-9)
+    assert m["orientation_rms_deg"] == pytest.approx(math.degrees(0.02), rel=1e-4)
+    assert m["ate_m"] == pytest.approx(math.hypot(0.01, 0.02), abs=1e-6)  # no alignment takes the offset away
+    assert m["nees_position_mean"] is None and m["nees_samples"] == 0  # no covariances given
     no_vel = estimation_metrics(gt, PoseTrajectory(est.t, est.p_w, est.q_wxyz))
     assert no_vel["velocity_rmse_mps"] is None
+
+
+def random_spd(rng: np.random.Generator, n: int, scale: float = 0.01) -> np.ndarray:
+    """n random symmetric positive definite 3x3 matrices with sigmas around ``scale``, anisotropic."""
+    A = rng.normal(size=(n, 3, 3)) * scale
+    return np.einsum("nij,nkj->nik", A, A) + np.eye(3) * (0.1 * scale) ** 2
+
+
+def random_rotations(rng: np.random.Generator, n: int) -> np.ndarray:
+    return np.array([so3.exp(w) for w in rng.normal(scale=1.5, size=(n, 3))])
+
+
+def draw(rng: np.random.Generator, P: np.ndarray) -> np.ndarray:
+    """One sample of N(0, P_i) per matrix, (n, 3)."""
+    L = np.linalg.cholesky(P)
+    return np.einsum("nij,nj->ni", L, rng.normal(size=(len(P), 3)))
+
+
+def full_cov(P_pos_body: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """(n, 9, 9) [rotation, position, velocity] covariances with the given position block and unrelated,
+    much larger rotation and velocity blocks (so that taking the wrong block shows)."""
+    n = len(P_pos_body)
+    C = np.zeros((n, 9, 9))
+    C[:, :3, :3] = random_spd(rng, n, 0.5)
+    C[:, 3:6, 3:6] = P_pos_body
+    C[:, 6:, 6:] = random_spd(rng, n, 2.0)
+    return C
+
+
+def test_nees_of_errors_drawn_from_their_covariance_averages_three() -> None:
+    rng = np.random.default_rng(11)
+    n = 20000
+    P = random_spd(rng, n)
+    x = nees(draw(rng, P), P)
+    assert np.mean(x) == pytest.approx(3.0, abs=0.1)  # std of the mean: sqrt(6 / n) = 0.017
+    assert np.var(x) == pytest.approx(6.0, rel=0.1)  # chi-square(3): variance 2 k
+    assert nees(np.array([[0.02, 0.0, 0.0]]), np.eye(3)[None] * 1e-4)[0] == pytest.approx(4.0)
+    # a covariance too small by 4 in every direction quadruples it: the test can tell an overconfident filter
+    assert np.mean(nees(draw(rng, P), P / 4)) == pytest.approx(12.0, rel=0.05)
+
+
+def test_rotated_covariance_gives_the_body_frame_nees() -> None:
+    """Errors and covariances in the body frame, rotated consistently into W: the same NEES; the unrotated
+    body covariance used with world errors gives a different (wrong) one."""
+    rng = np.random.default_rng(12)
+    n = 4000
+    R = random_rotations(rng, n)
+    P_b = random_spd(rng, n)
+    e_b = draw(rng, P_b)
+    e_w = np.einsum("nij,nj->ni", R, e_b)
+    P_w = position_covariance_world(R, full_cov(P_b, rng))
+    assert np.allclose(P_w, np.einsum("nij,njk,nlk->nil", R, P_b, R))
+    assert np.allclose(nees(e_w, P_w), nees(e_b, P_b), rtol=1e-9)
+    assert abs(np.mean(nees(e_w, P_b)) - 3.0) > 1.0  # forgetting the rotation is caught
+
+
+def test_position_covariance_world_input_checks() -> None:
+    with pytest.raises(MetricsError, match="cov must have shape"):
+        position_covariance_world(np.eye(3)[None], np.eye(6)[None])
+    with pytest.raises(MetricsError, match="R_wb must have shape"):
+        position_covariance_world(np.eye(3), np.eye(9)[None])
+    with pytest.raises(MetricsError, match="not positive definite"):
+        nees(np.ones((1, 3)), -np.eye(3)[None])
+    with pytest.raises(MetricsError, match="non-finite"):
+        nees(np.full((1, 3), np.nan), np.eye(3)[None])
+
+
+def consistent_estimate(seed: int, n: int = 3000):
+    """A ground truth and an estimate whose position errors are drawn from the covariances it reports (body
+    frame, as the smoother gives them), plus a few samples without a covariance."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) * 0.2
+    R = random_rotations(rng, n)
+    p = np.cumsum(rng.normal(scale=0.05, size=(n, 3)), axis=0)
+    gt = PoseTrajectory(t, p, rots_to_quats(R), v_w=rng.normal(size=(n, 3)))
+    P_b = random_spd(rng, n)
+    e_w = np.einsum("nij,nj->ni", R, draw(rng, P_b))
+    P_w = position_covariance_world(R, full_cov(P_b, rng))
+    P_w[::10] = np.nan  # these samples carry no covariance
+    est = PoseTrajectory(t, p + e_w, rots_to_quats(R), v_w=gt.v_w)
+    return gt, est, P_w, e_w
+
+
+def test_estimation_metrics_nees_of_a_consistent_estimate() -> None:
+    gt, est, P_w, e_w = consistent_estimate(13)
+    m = estimation_metrics(gt, est, P_w)
+    assert m["nees_samples"] == len(est) - len(est.t[::10])
+    assert m["nees_position_mean"] == pytest.approx(3.0, abs=0.25)
+    assert m["ate_m"] == pytest.approx(np.sqrt(np.mean(np.sum(e_w**2, axis=1))), rel=1e-9)
+    assert m["position_std_m"]["y"] == pytest.approx(np.std(e_w[:, 1]), rel=1e-9)
+    # an estimator whose covariance is twice too large reads about 1.5
+    half = estimation_metrics(gt, est, 2 * P_w)["nees_position_mean"]
+    assert half == pytest.approx(1.5, abs=0.15)
+    all_nan = np.full_like(P_w, np.nan)
+    assert estimation_metrics(gt, est, all_nan)["nees_position_mean"] is None
+    with pytest.raises(MetricsError, match="position_cov_w must have shape"):
+        estimation_metrics(gt, est, P_w[:-1])
+
+
+def test_nees_is_taken_against_the_reference_it_is_given() -> None:
+    """The ground truth has a motion-capture offset the estimator knows nothing about: NEES against it
+    grows; against the true trajectory (nees_reference) it stays near 3, while the RMSE is the ground truth's."""
+    truth, est, P_w, _ = consistent_estimate(14)
+    mocap = PoseTrajectory(truth.t, truth.p_w + [0.02, 0.0, 0.0], truth.q_wxyz, truth.v_w)
+    against_mocap = estimation_metrics(mocap, est, P_w)
+    against_truth = estimation_metrics(mocap, est, P_w, nees_reference=truth)
+    assert against_truth["nees_position_mean"] == pytest.approx(3.0, abs=0.25)
+    assert against_mocap["nees_position_mean"] > 4.0
+    assert against_truth["position_rmse_m"] == against_mocap["position_rmse_m"]
+    short = truth.select(slice(0, len(truth) // 2))
+    with pytest.raises(MetricsError, match="NEES reference"):
+        estimation_metrics(mocap, est, P_w, nees_reference=short)
+
+
+def test_timing_metrics() -> None:
+    ms = list(np.arange(1.0, 101.0))  # 1 .. 100
+    m = timing_metrics({"frontend_ms": [], "backend_keyframe_ms": ms, "backend_frame_ms": [1.0, 2.0, 6.0],
+                        "front_us": [5.0, 7.0, float("nan")]})
+    assert m["frontend_ms"] == {"median": None, "p99": None}
+    assert m["backend_keyframe_ms"]["median"] == pytest.approx(50.5)
+    assert m["backend_keyframe_ms"]["p99"] == pytest.approx(np.percentile(ms, 99))
+    assert m["front_us"] == {"median": 6.0, "p99": pytest.approx(6.98)}
+    assert m["backend_ms_per_frame_mean"] == pytest.approx(3.0)
+    assert timing_metrics({})["backend_ms_per_frame_mean"] is None
+    assert percentile_stats([2.0]) == {"median": 2.0, "p99": 2.0}

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from control import so3
-from evaluation.flight_metrics import estimation_metrics, step_metrics, tracking_metrics
+from evaluation.flight_metrics import (estimation_metrics, position_covariance_world, step_metrics, timing_metrics,
+                                       tracking_metrics)
 from evaluation.report import ReportError, format_summary_table, load_run, write_report
 from evaluation.trajectory import PoseTrajectory, rots_to_quats, write_tum
 
@@ -48,12 +49,27 @@ def synthetic_flight(seed: int = 0, with_estimate: bool = False) -> dict[str, np
     return f
 
 
-def make_run(tmp_path: Path, estimator: str = "truth") -> Path:
-    d = tmp_path / f"run_{estimator}"
+def vio_keyframes(f: dict[str, np.ndarray], every: int = 33, sigma: float = 0.01) -> dict[str, np.ndarray]:
+    """Keyframe rows as fly.py writes them to flight.npz: every ``every``-th sample, position errors of
+    ``sigma`` per axis with a covariance (body frame) that says so; the first keyframe has none."""
+    rng = np.random.default_rng(5)
+    k = np.arange(0, len(f["t"]), every)
+    cov = np.tile(np.eye(9) * sigma**2, (len(k), 1, 1))
+    cov[0] = np.nan
+    return {"vio_t": f["t"][k], "vio_p_w": f["p_w"][k] + rng.normal(scale=sigma, size=(len(k), 3)),
+            "vio_v_w": f["v_w"][k] + rng.normal(scale=0.01, size=(len(k), 3)), "vio_q_wxyz": f["q_wxyz"][k],
+            "vio_cov": cov}
+
+
+def make_run(tmp_path: Path, estimator: str = "truth", old_schema: bool = False) -> Path:
+    """A run folder; ``old_schema``: as the flights before the VIO block wrote them (estimate_vio.tum only, Psi
+    as psi_rmse, no timing, no vio_* arrays)."""
+    d = tmp_path / f"run_{estimator}{'_old' if old_schema else ''}"
     d.mkdir()
     est = estimator != "truth"
     f = synthetic_flight(with_estimate=est)
-    np.savez(d / "flight.npz", **f)
+    vio_rows = vio_keyframes(f) if est and not old_schema else {}
+    np.savez(d / "flight.npz", **f, **vio_rows)
     gt = PoseTrajectory(f["t"], f["p_w"], f["q_wxyz"], f["v_w"])
     write_tum(d / "groundtruth.tum", gt)
     yaw_q = np.c_[np.cos(f["yaw_d"] / 2), 0 * f["yaw_d"], 0 * f["yaw_d"], np.sin(f["yaw_d"] / 2)]
@@ -65,12 +81,29 @@ def make_run(tmp_path: Path, estimator: str = "truth") -> Path:
                "tracking": tracking_metrics(f["t"], f["p_w"], f["v_w"], f["q_wxyz"], f["p_d"], f["v_d"], mask),
                "step": step_metrics(f["t"], f["p_w"], [3.0, 13.0, 23.0], ["z", "x", "y"], [-1.0, 1.0, 1.0],
                                     p_d=f["p_d"])}
-    if est:
+    if est and old_schema:
         ctl = PoseTrajectory(f["t"], f["p_est"], f["q_est"], f["v_est"])
         vio = ctl.select(slice(0, None, 7))
         write_tum(d / "estimate_control.tum", ctl)
         write_tum(d / "estimate_vio.tum", vio)
-        metrics["estimation"] = {"vio": estimation_metrics(gt, vio), "control": estimation_metrics(gt, ctl)}
+        old = {}
+        for name, tr in (("vio", vio), ("control", ctl)):
+            e = estimation_metrics(gt, tr)
+            old[name] = {k: e[k] for k in ("n_samples", "position_rmse_m", "position_std_m", "velocity_rmse_mps",
+                                           "velocity_std_mps")}
+            old[name].update(psi_rmse=e["orientation_psi_rmse"], psi_std=e["orientation_psi_std"],
+                             angle_rmse_deg=e["orientation_rms_deg"])
+        metrics["estimation"] = old
+    elif est:
+        ctl = PoseTrajectory(f["t"], f["p_est"], f["q_est"], f["v_est"])
+        vio = PoseTrajectory(vio_rows["vio_t"], vio_rows["vio_p_w"], vio_rows["vio_q_wxyz"], vio_rows["vio_v_w"])
+        write_tum(d / "estimate_control.tum", ctl)
+        write_tum(d / "estimate_vio.tum", vio)
+        P_w = position_covariance_world(vio.R_wb, vio_rows["vio_cov"])
+        metrics["estimation"] = {"vio": estimation_metrics(gt, vio, P_w), "control": estimation_metrics(gt, ctl),
+                                 "batch_ate_m": 0.01234, "batch": {"fixed_lag_ate_m": 0.0155}}
+        metrics["timing"] = timing_metrics({"frontend_ms": [4.0, 5.0], "backend_keyframe_ms": [12.0, 13.0],
+                                            "backend_frame_ms": [3.0, 3.5], "front_us": [20.0, 30.0]})
     (d / "metrics.json").write_text(json.dumps(metrics))
     (d / "config.json").write_text(json.dumps({"experiment": "step", "speed": 1.0, "estimator": estimator,
                                                "camera": "landmarks", "seed": 0}))
@@ -107,8 +140,37 @@ def test_report_with_estimates_shows_our_numbers(tmp_path: Path) -> None:
     m = json.loads((d / "metrics.json").read_text())
     assert f"{m['estimation']['vio']['position_rmse_m']['x']:.4f}" in page
     assert f"{m['estimation']['control']['velocity_rmse_mps']['z']:.4f}" in page
-    assert f"{m['estimation']['control']['psi_rmse']:.4e}" in page
-    assert len(images(page)) == 4
+    assert f"{m['estimation']['control']['orientation_psi_rmse']:.4e}" in page
+    assert f"{m['estimation']['vio']['orientation_psi_rmse']:.4e}" in page
+    assert f"{m['estimation']['vio']['nees_position_mean']:.2f}" in page and "0.0123" in page  # NEES, batch ATE
+    assert f"{m['estimation']['vio']['ate_m']:.4f}" in page
+    assert "12.50" in page and "Estimator timing" in page  # median per keyframe
+    # tracking figures with the estimates, then the estimate errors (position with the VIO 3 sigma band, velocity)
+    assert len(images(page)) == 6 and "Position estimate error" in page and "Velocity estimate error" in page
+    assert m["estimation"]["vio"]["nees_samples"] == len(run.estimates["vio"]) - 1  # the first has no covariance
+    assert run.estimates["vio"].v_w is not None  # read from flight.npz, with velocities
+
+
+def test_report_reads_an_old_run_folder(tmp_path: Path) -> None:
+    """Before the VIO block: Psi as psi_rmse, no timing, the VIO estimate only in estimate_vio.tum."""
+    d = make_run(tmp_path, "smoother", old_schema=True)
+    page = write_report(d).read_text()
+    m = json.loads((d / "metrics.json").read_text())
+    assert f"{m['estimation']['vio']['psi_rmse']:.4e}" in page
+    assert f"{m['estimation']['control']['position_rmse_m']['y']:.4f}" in page
+    assert "Estimator timing" not in page
+    assert len(images(page)) == 6  # the VIO (from estimate_vio.tum, no velocities) and the 200 Hz state
+    assert "psi RMSE" in format_summary_table(m)
+
+
+def test_vio_rows_of_a_wrong_length_are_named(tmp_path: Path) -> None:
+    d = make_run(tmp_path, "smoother")
+    with np.load(d / "flight.npz") as z:
+        f = {k: z[k] for k in z.files}
+    f["vio_cov"] = f["vio_cov"][:-1]
+    np.savez(d / "flight.npz", **f)
+    with pytest.raises(ReportError, match="flight.npz: array 'vio_cov' has"):
+        load_run(d)
 
 
 def test_report_errors_name_the_file(tmp_path: Path) -> None:
@@ -139,7 +201,7 @@ def test_format_summary_table(tmp_path: Path) -> None:
     s = format_summary_table(m)
     assert "step" in s and "complete" in s and "realtime x2.50" in s
     assert f"{m['tracking']['position_rmse_m']['norm']:.4f}" in s
-    assert "rise [s]" in s and "est vio" in s
+    assert "rise [s]" in s and "est vio" in s and "NEES" in s and "batch ATE" in s and "keyframe 12.5" in s
     lines = s.splitlines()
     assert len(lines) >= 8
     # Tolerates a minimal (e.g. crashed-early) metrics dict.

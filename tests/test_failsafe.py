@@ -95,7 +95,7 @@ def test_a_one_second_blackout_is_ridden_out():
 def test_a_camera_that_dies_makes_the_vehicle_hold_and_land():
     r = _fly((12.0, 1e9), 22.0)
     assert not r.crashed and not r.completed
-    assert r.failsafe.startswith("no keyframe with 5 or more landmark observations")
+    assert r.failsafe.startswith("no keyframe with 5 or more feature tracks")
     t_fail = float(r.failsafe.rsplit("t = ", 1)[1].split(" s")[0])
     assert 13.3 < t_fail < 13.55  # 1.5 s after the last keyframe (one per 1/6 s) before the blackout
     L = r.log

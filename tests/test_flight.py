@@ -143,13 +143,46 @@ def test_whole_figure8_with_the_rendered_camera_completes():
 
 
 
-def test_closed_loop_on_the_smoother_flies_the_fast_figure8():
+def test_closed_loop_on_the_smoother_flies_the_fast_figure8(tmp_path):
     """The controller flies on the VIO state (smoother + front, landmark camera) through the 2.3 m/s figure-8:
-    the estimate stays within 3 cm per axis of Vicon, and tracking stays close to the truth-state flight's."""
-    m = fly_metrics(experiment="figure8", speed=2.3, estimator="smoother")
+    the estimate stays within 3 cm per axis of Vicon, and tracking stays close to the truth-state flight's.
+    The run folder carries the keyframe estimates and the estimation and timing blocks of issue 3."""
+    import json
+    from phonepilot.fly import write_run_folder
+    from evaluation.trajectory import read_tum
+    config = FlightConfig(camera="landmarks", experiment="figure8", speed=2.3, estimator="smoother")
+    mission, result, images, room, model = run_flight(config)
+    write_run_folder(tmp_path / "run", config, mission, result, images, room, model, None)
+    m = json.loads((tmp_path / "run" / "metrics.json").read_text())
     assert m["completed"], m["status"]
-    est = m["estimation"]["control"]
-    assert max(est["position_rmse_m"][a] for a in "xyz") <= 0.03, est["position_rmse_m"]
-    assert max(est["velocity_rmse_mps"][a] for a in "xyz") <= 0.04, est["velocity_rmse_mps"]
-    assert est["angle_rmse_deg"] <= 0.5
+    est = m["estimation"]
+    for name in ("vio", "control"):
+        e = est[name]
+        for key in ("position_rmse_m", "position_std_m", "velocity_rmse_mps", "velocity_std_mps"):
+            assert set("xyz") <= set(e[key]), (name, key)
+        for key in ("orientation_psi_rmse", "orientation_psi_std", "orientation_rms_deg", "ate_m"):
+            assert e[key] is not None and e[key] >= 0.0, (name, key)
+        assert max(e["position_rmse_m"][a] for a in "xyz") <= 0.03, (name, e["position_rmse_m"])
+        assert max(e["velocity_rmse_mps"][a] for a in "xyz") <= 0.04, (name, e["velocity_rmse_mps"])
+        assert e["orientation_rms_deg"] <= 0.5
+    assert est["control"]["nees_position_mean"] is None  # the 200 Hz state carries no covariance
+    vio = est["vio"]
+    assert vio["nees_position_mean"] > 0.0 and vio["nees_samples"] == vio["n_samples"] > 100
+    assert est["batch_ate_m"] > 0.0 and est["batch"]["keyframes"] == vio["n_samples"]
+    assert est["batch"]["fixed_lag_ate_m"] == pytest.approx(vio["ate_m"], rel=1e-9)  # same keyframes, same Vicon
+    assert est["batch"]["error_after"] <= est["batch"]["error_before"]
+    tm = m["timing"]
+    assert tm["frontend_ms"] == {"median": None, "p99": None}  # the landmark camera has no front end
+    for key in ("backend_keyframe_ms", "front_us"):
+        assert 0.0 < tm[key]["median"] <= tm[key]["p99"], key
+    assert tm["backend_ms_per_frame_mean"] > 0.0
+    assert 0 < tm["n"]["backend_keyframe_ms"] < tm["n"]["backend_frame_ms"] <= m["link"]["camera_frames"]
     assert m["tracking"]["position_rmse_m"]["norm"] <= 0.04
+    # the keyframe estimates in the run folder: the TUM file and flight.npz rows agree with the smoother's
+    kf = read_tum(tmp_path / "run" / "estimate_vio.tum")
+    with np.load(tmp_path / "run" / "flight.npz") as z:
+        assert np.array_equal(z["vio_t"], kf.t) and z["vio_cov"].shape == (len(kf), 9, 9)
+        assert np.allclose(z["vio_p_w"], kf.p_w, atol=1e-6)
+    assert len(kf) == len(result.estimator["vio"]) and len(kf) > vio["n_samples"]  # whole flight in the file
+    page = (tmp_path / "run" / "report.html").read_text()
+    assert "Position estimate error" in page and "Optimality" in page
