@@ -28,7 +28,7 @@ class FlightConfig:
     speed: float = 0.9
     """Peak speed of the tracked trajectory [m/s], in (0, 3]; the paper flew 0.5, 0.9, 1.8, 2.3. figure8 and
     ces use it; step (raw setpoint jumps) does not."""
-    estimator: str = "truth"
+    estimator: str = "smoother"
     """Where the controller's state comes from: truth (the simulator's state) or smoother (the GTSAM VIO
     smoother at keyframes plus the 200 Hz preintegration front)."""
     camera: str = "render"

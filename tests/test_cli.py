@@ -34,14 +34,14 @@ def test_bad_options_exit_nonzero_with_a_message_and_write_nothing(tmp_path, arg
 
 def test_unwritable_out_folder(tmp_path):
     # /proc refuses new folders even to root, where a chmod-ed folder would not
-    r = run_cli("fly", "--camera", "landmarks", "--out", "/proc/phonepilot-test/run")
+    r = run_cli("fly", "--estimator", "truth", "--camera", "landmarks", "--out", "/proc/phonepilot-test/run")
     assert r.returncode == 2 and "cannot write the output folder" in r.stderr and "Traceback" not in r.stderr
 
 
 def test_out_folder_under_a_file_is_refused(tmp_path):
     f = tmp_path / "afile"
     f.write_text("x")
-    r = run_cli("fly", "--camera", "landmarks", "--out", str(f / "run"))
+    r = run_cli("fly", "--estimator", "truth", "--camera", "landmarks", "--out", str(f / "run"))
     assert r.returncode == 2 and "cannot write the output folder" in r.stderr
 
 
@@ -49,7 +49,7 @@ def test_existing_out_folder_is_not_overwritten(tmp_path):
     out = tmp_path / "run"
     out.mkdir()
     (out / "keep.txt").write_text("mine")
-    r = run_cli("fly", "--camera", "landmarks", "--out", str(out))
+    r = run_cli("fly", "--estimator", "truth", "--camera", "landmarks", "--out", str(out))
     assert r.returncode == 2 and "already exists" in r.stderr
     assert (out / "keep.txt").read_text() == "mine"
 
@@ -92,7 +92,7 @@ def test_failure_while_writing_leaves_no_run_folder(tmp_path, monkeypatch):
     monkeypatch.setattr(fly, "write_report", boom)
     monkeypatch.setattr(fly, "run_flight", _tiny_flight)
     out = tmp_path / "run"
-    code = cli.main(["fly", "--camera", "landmarks", "--out", str(out), "--quiet"])
+    code = cli.main(["fly", "--estimator", "truth", "--camera", "landmarks", "--out", str(out), "--quiet"])
     assert code == 2
     assert list(tmp_path.iterdir()) == []
 
@@ -113,7 +113,7 @@ def test_fly_then_report_end_to_end(tmp_path):
     """A whole figure-8 at 2.3 m/s through the CLI; the run folder is complete, report rebuilds it, and its
     config.json flies the same run again."""
     out = tmp_path / "run"
-    r = run_cli("fly", "--speed", "2.3", "--camera", "landmarks", "--seed", "7", "--out", str(out),
+    r = run_cli("fly", "--speed", "2.3", "--estimator", "truth", "--camera", "landmarks", "--seed", "7", "--out", str(out),
                 "--rerun", str(out / "flight.rrd"))
     assert r.returncode == 0, r.stderr
     for name in ("config.json", "metrics.json", "groundtruth.tum", "setpoint.tum", "flight.npz", "report.html",
@@ -140,7 +140,7 @@ def test_fly_then_report_end_to_end(tmp_path):
 @pytest.mark.parametrize("rerun, words", [("run/config.json", "wants a .rrd"), ("run", "wants a .rrd"),
                                           ("run/../run/metrics.rrd/..", "wants a .rrd")])
 def test_rerun_paths_that_would_clobber_the_run_are_refused_before_flying(tmp_path, rerun, words):
-    r = run_cli("fly", "--camera", "landmarks", "--out", str(tmp_path / "run"), "--rerun", str(tmp_path / rerun))
+    r = run_cli("fly", "--estimator", "truth", "--camera", "landmarks", "--out", str(tmp_path / "run"), "--rerun", str(tmp_path / rerun))
     assert r.returncode == 2 and words in r.stderr
     assert list(tmp_path.iterdir()) == []
 
@@ -149,13 +149,13 @@ def test_rerun_into_a_new_folder_beside_the_run(tmp_path, monkeypatch):
     import phonepilot.fly as fly
     monkeypatch.setattr(fly, "run_flight", _tiny_flight)
     out, rrd = tmp_path / "run", tmp_path / "recordings" / "new" / "flight.rrd"
-    code = cli.main(["fly", "--camera", "landmarks", "--out", str(out), "--rerun", str(rrd), "--quiet"])
+    code = cli.main(["fly", "--estimator", "truth", "--camera", "landmarks", "--out", str(out), "--rerun", str(rrd), "--quiet"])
     assert code == 3  # the tiny flight is incomplete, but both outputs are written
     assert (out / "metrics.json").is_file() and rrd.stat().st_size > 100
 
 
 def test_export_dataset_needs_the_rendered_camera(tmp_path):
-    r = run_cli("fly", "--camera", "landmarks", "--out", str(tmp_path / "run"),
+    r = run_cli("fly", "--estimator", "truth", "--camera", "landmarks", "--out", str(tmp_path / "run"),
                 "--export-dataset", str(tmp_path / "ds"))
     assert r.returncode == 2 and "needs the rendered camera" in r.stderr
     assert list(tmp_path.iterdir()) == []

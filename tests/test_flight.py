@@ -73,7 +73,7 @@ def test_a_hard_touch_down_is_a_crash():
 
 
 def fly_metrics(**kw):
-    config = FlightConfig(camera="landmarks", **kw)
+    config = FlightConfig(camera="landmarks", **{"estimator": "truth", **kw})
     mission, result, _, _, _ = run_flight(config)
     return compute_metrics(config, mission, result)
 
@@ -135,7 +135,7 @@ def test_rendered_camera_pipeline_is_deterministic_and_delivers_every_frame_afte
 
 @pytest.mark.slow
 def test_whole_figure8_with_the_rendered_camera_completes():
-    config = FlightConfig(experiment="figure8", speed=0.9, camera="render")
+    config = FlightConfig(experiment="figure8", speed=0.9, camera="render", estimator="truth")
     mission, result, _, _, _ = run_flight(config)
     m = compute_metrics(config, mission, result)
     assert m["completed"], m["status"]
