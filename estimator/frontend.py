@@ -277,7 +277,6 @@ class Frontend:
         """
         start = time.perf_counter()
         t, R = self._validate(t, image, R_c1c0)
-        o = self.options
         pyramid = image.copy()  # the Python binding takes images (it builds the pyramids itself)
         stats = dict(n_tracked=0, n_new=0, n_lost=0, n_fb_rejected=0, n_error_rejected=0, n_ransac_rejected=0,
                      ransac_ran=False, ransac_method="none", consensus_failed=False)
@@ -440,7 +439,7 @@ class Frontend:
 
     def _detect(self, image: np.ndarray, uv: np.ndarray) -> np.ndarray:
         """New corners (M, 2) float64: in cells with room, away from the tracks, strongest first, up to budget."""
-        o, cam = self.options, self.intrinsics
+        o = self.options
         room = o.max_features - len(uv)
         if room <= 0:
             return np.zeros((0, 2))
