@@ -23,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from estimator.batch import batch_ate, optimize_batch  # noqa: E402
 from estimator.smoother import Smoother, SmootherOptions  # noqa: E402
-from phonepilot.vio_data import fly, truth  # noqa: E402
+from phonepilot.vio_data import fly, replay  # noqa: E402
 
 T_START = 2.9
 
@@ -36,23 +36,9 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
     data = fly(False, args.duration, seed=args.seed, speed=args.speed)
-    log, imu = data["log"], data["imu"]
+    log = data["log"]
     sm = Smoother(replace(SmootherOptions(), record_graph=True))
-    k0 = int(round(T_START * 200))
-    for s in imu[:k0 + 1]:
-        sm.add_imu(s)
-    sm.initialize(truth(log, float(log["t"][k0])))
-    ki, online = k0 + 1, []
-    for fr in data["frames"]:
-        if fr.t <= log["t"][k0]:
-            continue
-        while ki < len(imu) and imu[ki].t <= fr.t + 0.02:
-            sm.add_imu(imu[ki])
-            ki += 1
-        n = sm.health["keyframes"]
-        est = sm.add_frame(fr)
-        if sm.health["keyframes"] > n:
-            online.append(est)
+    _, online = replay(data, sm, T_START)
     rec = sm.recorded
     links = dict(rec.same_point)
     cpu, res = [], None

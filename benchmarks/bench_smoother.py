@@ -17,6 +17,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from estimator.smoother import Smoother, SmootherOptions  # noqa: E402
+from evaluation.flight_metrics import nees as position_nees, position_covariance_world  # noqa: E402
 from estimator.smoother_smart import SmartSmoother  # noqa: E402
 from phonepilot.vio_data import fly, truth  # noqa: E402
 
@@ -63,12 +64,9 @@ def main() -> None:
         out.append((est, truth(log, fr.t)))
     cpu = time.process_time() - cpu0
     rmse = position_rmse(out)
-    nees = []  # position NEES at the keyframes; the Pose3 position block is in the body frame: rotate it
-    for est, tru in out:
-        if est.cov is not None:
-            S_w = est.R_wb @ est.cov[3:6, 3:6] @ est.R_wb.T
-            e = est.p_w - tru.p_w
-            nees.append(float(e @ np.linalg.solve(S_w, e)))
+    kf = [(est, tru) for est, tru in out if est.cov is not None]  # position NEES at the keyframes
+    nees = position_nees(np.array([e.p_w - t.p_w for e, t in kf]).reshape(-1, 3), position_covariance_world(
+        np.array([e.R_wb for e, _ in kf]).reshape(-1, 3, 3), np.array([e.cov for e, _ in kf]).reshape(-1, 9, 9)))
     print(json.dumps({
         "vision": "smart" if args.smart else "landmarks", "seed": args.seed, "speed_mps": args.speed, "keyframe_every": opts.keyframe_every, "window_s": opts.window_s,
         "backend_keyframe_ms": {"median": float(np.median(kf_ms)), "p99": float(np.percentile(kf_ms, 99))},
@@ -76,7 +74,7 @@ def main() -> None:
         "keyframes": len(kf_ms), "frames": len(frame_ms), "cpu_s": cpu,
         "position_rmse_m": dict(zip("xyz", rmse.round(4).tolist())),
         "resets": sm.health["resets"], "covariance": opts.covariance,
-        "nees_position_mean": float(np.mean(nees)) if nees else None,
+        "nees_position_mean": float(np.mean(nees)) if len(nees) else None,
     }, indent=1))
 
 

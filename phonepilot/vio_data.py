@@ -38,6 +38,30 @@ def fly(ideal: bool, duration: float, seed: int = 0, speed: float = 0.9) -> dict
     return {"log": log, "frames": frames, "imu": imu}
 
 
+def replay(data: dict, smoother, t_start: float, t_end: float = float("inf"), latency: float = 0.02):
+    """Feed a :func:`fly` recording to a smoother as a flight would: initialise at the truth at the IMU sample
+    nearest t_start [s], then for each frame in (t_start, t_end] the IMU up to frame time + latency [s], then the
+    frame. Returns ([(estimate, truth at the frame time)] per frame, [keyframe estimates])."""
+    log, imu = data["log"], data["imu"]
+    k0 = int(round(t_start * 200))
+    for s in imu[:k0 + 1]:
+        smoother.add_imu(s)
+    smoother.initialize(truth(log, float(log["t"][k0])))
+    ki, out, keyframes = k0 + 1, [], []
+    for fr in data["frames"]:
+        if fr.t <= log["t"][k0] or fr.t > t_end:
+            continue
+        while ki < len(imu) and imu[ki].t <= fr.t + latency:
+            smoother.add_imu(imu[ki])
+            ki += 1
+        n = smoother.health["keyframes"]
+        est = smoother.add_frame(fr)
+        if smoother.health["keyframes"] > n:
+            keyframes.append(est)
+        out.append((est, truth(log, fr.t)))
+    return out, keyframes
+
+
 def truth(log: dict, t: float) -> NavEstimate:
     """The true state at t (linear interpolation of the 200 Hz log; rotation of the nearest sample)."""
     k = int(np.argmin(np.abs(log["t"] - t)))

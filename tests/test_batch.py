@@ -12,7 +12,7 @@ from estimator.batch import (BatchError, batch_ate, keyframe_estimates, merge_re
                              position_ate)
 from estimator.smoother import Recording, Smoother, SmootherOptions
 from estimator.types import NavEstimate
-from phonepilot.vio_data import fly, truth
+from phonepilot.vio_data import fly, replay
 
 T_START, DURATION = 2.9, 16.0
 
@@ -20,24 +20,8 @@ T_START, DURATION = 2.9, 16.0
 def run(data: dict, smoother: Smoother, t_end: float = DURATION):
     """Initialise at the truth at T_START, feed IMU up to each frame + 20 ms and the frames up to t_end; return
     the smoother, its online keyframe estimates (what add_frame returned at keyframes) and the landmark map's
-    re-identifications {L(j): L(map id)} (Recording does not carry them yet: read from the smoother's
-    bookkeeping)."""
-    log, imu = data["log"], data["imu"]
-    k0 = int(round(T_START * 200))
-    for s in imu[:k0 + 1]:
-        smoother.add_imu(s)
-    smoother.initialize(truth(log, float(log["t"][k0])))
-    ki, kfs = k0 + 1, []
-    for fr in data["frames"]:
-        if fr.t <= log["t"][k0] or fr.t > t_end:
-            continue
-        while ki < len(imu) and imu[ki].t <= fr.t + 0.02:
-            smoother.add_imu(imu[ki])
-            ki += 1
-        n = smoother.health["keyframes"]
-        est = smoother.add_frame(fr)
-        if smoother.health["keyframes"] > n:
-            kfs.append(est)
+    re-identifications {L(j): L(map id)}."""
+    _, kfs = replay(data, smoother, T_START, t_end)
     return smoother, kfs, dict(smoother.recorded.same_point)
 
 

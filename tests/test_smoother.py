@@ -8,27 +8,15 @@ import pytest
 from control import so3
 from estimator.smoother import Smoother, SmootherError, SmootherOptions
 from estimator.types import FeatureFrame, ImuSample, NavEstimate
-from phonepilot.vio_data import fly, truth
+from phonepilot.vio_data import fly, replay
 
 
 def run(data: dict, t_start: float, t_end: float, options: SmootherOptions = SmootherOptions(),
         smoother: Smoother | None = None):
-    """Initialise at the truth at the IMU sample nearest t_start, feed IMU up to each frame's time + 20 ms
-    (the camera latency) then the frame. Returns (smoother, [(estimate, truth)])."""
-    log, imu = data["log"], data["imu"]
-    k0 = int(round(t_start * 200))
+    """Initialise at the truth at t_start, feed IMU up to each frame's time + 20 ms (the camera latency) then
+    the frame. Returns (smoother, [(estimate, truth)])."""
     sm = smoother or Smoother(options)
-    for s in imu[:k0 + 1]:
-        sm.add_imu(s)
-    sm.initialize(truth(log, float(log["t"][k0])))
-    ki, out = k0 + 1, []
-    for fr in data["frames"]:
-        if fr.t <= log["t"][k0] or fr.t > t_end:
-            continue
-        while ki < len(imu) and imu[ki].t <= fr.t + 0.02:
-            sm.add_imu(imu[ki])
-            ki += 1
-        out.append((sm.add_frame(fr), truth(log, fr.t)))
+    out, _ = replay(data, sm, t_start, t_end)
     return sm, out
 
 
