@@ -251,12 +251,41 @@ class RenderedCamera:
         # renderer samples each pixel at its corner, not its centre, and flips rows: the axis lands at
         # (W/2, H/2 - 1), half a pixel off the symmetric centre in each direction (measured with point markers).
         crx, cry = self.render_width / 2.0, self.render_height / 2.0 - 1.0
-        mx = (xn[:, 0] * f_r + crx).reshape(m.height, m.width).astype(np.float32)
-        my = (xn[:, 1] * f_r + cry).reshape(m.height, m.width).astype(np.float32)
-        self.map1, self.map2 = cv2.convertMaps(mx, my, cv2.CV_16SC2)
+        self._mx = (xn[:, 0] * f_r + crx).reshape(m.height, m.width).astype(np.float32)
+        self._my = (xn[:, 1] * f_r + cry).reshape(m.height, m.width).astype(np.float32)
+        self.map1, self.map2 = cv2.convertMaps(self._mx, self._my, cv2.CV_16SC2)
         vfov_deg = math.degrees(2.0 * math.atan((self.render_height / 2.0) / f_r))
         self.projection = p.computeProjectionMatrixFOV(
             fov=vfov_deg, aspect=self.render_width / self.render_height, nearVal=options.near, farVal=options.far)
+        self._bands: dict[tuple[int, int], _Band] = {}
+
+    def band(self, index: int, count: int) -> "_Band":
+        """Band ``index`` of ``count``: output rows [row0, row1) (equal split of the image height), the pinhole
+        rows they sample (with the bilinear warp's margin), that strip's projection and its warp maps."""
+        key = (int(index), int(count))
+        if not 0 <= key[0] < key[1] or key[1] > self.model.height:
+            raise CameraModelError(f"band {index} of {count}: need 0 <= index < count <= {self.model.height}")
+        if key not in self._bands:
+            self._bands[key] = self._make_band(*key)
+        return self._bands[key]
+
+    def _make_band(self, index: int, count: int) -> "_Band":
+        h = self.model.height
+        row0, row1 = index * h // count, (index + 1) * h // count
+        my = self._my[row0:row1]
+        if count == 1:
+            r0, r1, projection = 0, self.render_height, self.projection
+        else:
+            r0 = max(0, int(math.floor(float(my.min()))) - 1)
+            r1 = min(self.render_height, int(math.floor(float(my.max()))) + 3)
+            # the full frustum's rows [r0, r1): the tiny renderer then samples the same rays as in the full
+            # render (pixel-identical but for a few texel-boundary roundings, measured ~1e-5 of the pixels)
+            n, f = self.options.near, self.render_f
+            half_w, half_h = self.render_width / 2.0, self.render_height / 2.0
+            projection = p.computeProjectionMatrix(-n * half_w / f, n * half_w / f, n * (half_h - r1) / f,
+                                                   n * (half_h - r0) / f, n, self.options.far)
+        map1, map2 = cv2.convertMaps(self._mx[row0:row1], my - np.float32(r0), cv2.CV_16SC2)
+        return _Band(row0, row1, r0, r1, list(projection), map1, map2)
 
     def view_matrix(self, R_wc: np.ndarray, p_wc: np.ndarray) -> list[float]:
         """pybullet view matrix (16 floats) for a camera pose in the NED world."""
@@ -266,37 +295,69 @@ class RenderedCamera:
         up = -(D @ R_wc[:, 1])
         return p.computeViewMatrix(eye.tolist(), (eye + forward).tolist(), up.tolist())
 
-    def render_pinhole(self, R_wc: np.ndarray, p_wc: np.ndarray) -> np.ndarray:
-        """The undistorted pinhole RGBA render (render_height, render_width, 4) uint8."""
+    def render_pinhole(self, R_wc: np.ndarray, p_wc: np.ndarray, band: "_Band | None" = None) -> np.ndarray:
+        """The undistorted pinhole RGBA render (render_height, render_width, 4) uint8, or only the rows
+        [band.pin0, band.pin1) of it."""
         o = self.options
+        rows = self.render_height if band is None else band.pin1 - band.pin0
+        projection = self.projection if band is None else band.projection
         _, _, rgba, _, _ = p.getCameraImage(
-            self.render_width, self.render_height, viewMatrix=self.view_matrix(R_wc, p_wc),
-            projectionMatrix=self.projection, renderer=p.ER_TINY_RENDERER, shadow=0,
+            self.render_width, rows, viewMatrix=self.view_matrix(R_wc, p_wc),
+            projectionMatrix=projection, renderer=p.ER_TINY_RENDERER, shadow=0,
             lightDirection=[0.4, -0.3, 1.0], lightAmbientCoeff=o.ambient, lightDiffuseCoeff=o.diffuse,
             lightSpecularCoeff=0.0, flags=p.ER_NO_SEGMENTATION_MASK, physicsClientId=self.client_id)
-        return np.asarray(rgba, dtype=np.uint8).reshape(self.render_height, self.render_width, 4)
+        return np.asarray(rgba, dtype=np.uint8).reshape(rows, self.render_width, 4)
 
     def warp(self, img: np.ndarray) -> np.ndarray:
         """Pinhole render (any channels) -> distorted image of the model's size."""
         return cv2.remap(img, self.map1, self.map2, interpolation=cv2.INTER_LINEAR,
                          borderMode=cv2.BORDER_REPLICATE)
 
-    def add_noise(self, gray: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
-        """Add Gaussian pixel noise (options.noise_sigma grey levels) from ``rng`` (default: own generator)."""
+    def add_noise(self, gray: np.ndarray, rng: np.random.Generator | None, rows: slice = slice(None)) -> np.ndarray:
+        """Add Gaussian pixel noise (options.noise_sigma grey levels) from ``rng`` (default: own generator).
+
+        ``gray`` holds the image rows ``rows``; the draw is always the whole image's, so a band gets exactly the
+        noise it has in the whole frame."""
         if self.options.noise_sigma <= 0:
             return gray
         rng = self.rng if rng is None else rng
-        noisy = gray.astype(np.float32) + rng.standard_normal(gray.shape, dtype=np.float32) * self.options.noise_sigma
+        shape = (self.model.height, self.model.width)
+        noise = rng.standard_normal(shape, dtype=np.float32)[rows]
+        noisy = gray.astype(np.float32) + noise * self.options.noise_sigma
         return np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
 
     def render(self, R_wc: np.ndarray, p_wc: np.ndarray, rng: np.random.Generator | None = None,
-               rgb: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
-        """Render at the camera pose (R_wc (3, 3), p_wc (3,) NED) -> (gray (H, W) uint8, rgb (H, W, 3) or None).
+               rgb: bool = False, band: tuple[int, int] = (0, 1)) -> tuple[np.ndarray, np.ndarray | None]:
+        """Render at the camera pose (R_wc (3, 3), p_wc (3,) NED) -> (gray (h, W) uint8, rgb (h, W, 3) or None),
+        h the rows of ``band`` = (index, count) (the whole image by default; see :meth:`band`).
 
         Noise comes from ``rng`` if given, else from the camera's own generator.
         """
-        rgba = self.render_pinhole(R_wc, p_wc)
-        gray = self.warp(cv2.cvtColor(rgba, cv2.COLOR_RGBA2GRAY))
-        gray = self.add_noise(gray, rng)
-        color = self.warp(np.ascontiguousarray(rgba[:, :, :3])) if rgb else None
+        b = self.band(*band)
+        rgba = self.render_pinhole(R_wc, p_wc, None if band[1] == 1 else b)
+        gray = cv2.remap(cv2.cvtColor(rgba, cv2.COLOR_RGBA2GRAY), b.map1, b.map2, interpolation=cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_REPLICATE)
+        gray = self.add_noise(gray, rng, slice(b.row0, b.row1))
+        color = None
+        if rgb:
+            color = cv2.remap(np.ascontiguousarray(rgba[:, :, :3]), b.map1, b.map2, interpolation=cv2.INTER_LINEAR,
+                              borderMode=cv2.BORDER_REPLICATE)
         return gray, color
+
+
+@dataclass(frozen=True, eq=False)
+class _Band:
+    """A horizontal strip of the output image and the pinhole strip it is warped from."""
+
+    row0: int
+    """First output row."""
+    row1: int
+    """One past the last output row."""
+    pin0: int
+    """First pinhole row rendered."""
+    pin1: int
+    """One past the last pinhole row rendered."""
+    projection: list
+    """The strip's pybullet projection matrix (16 floats)."""
+    map1: np.ndarray
+    map2: np.ndarray

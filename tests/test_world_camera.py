@@ -332,7 +332,7 @@ def test_render_worker_matches_in_process_render(client):
     build_room(client, "ces_stage", seed=4)
     local = RenderedCamera(client, m, opts)
     poses = [_centre_pose(m), _centre_pose(m, yaw=0.3, h=1.5)]
-    with RenderWorker("ces_stage", 4, m, noise_seed=9, options=opts) as worker:
+    with RenderWorker("ces_stage", 4, m, noise_seed=9, options=opts, processes=1) as worker:
         for k, (R_wc, p_wc) in enumerate(poses):
             worker.submit(k, k / 30, R_wc, p_wc)
         second = worker.collect(1)  # out of order is fine
@@ -350,6 +350,41 @@ def test_render_worker_matches_in_process_render(client):
         ref, _ = local.render(*poses[k], rng=frame_rng(9, k))
         assert np.array_equal(img.gray, ref)
     assert not np.array_equal(first.gray, second.gray)
+
+
+def test_bands_stack_to_the_whole_frame(client):
+    """Rendered in bands (as by several worker processes), the frame is the whole render but for a few pixels
+    where the tiny renderer's texel lookup rounds differently; the noise of a band is the frame's."""
+    m = CameraModel()
+    build_room(client, "grasp_lab", seed=0)
+    cam = RenderedCamera(client, m, RenderOptions(noise_sigma=2.0))
+    for k, (R_wc, p_wc) in enumerate([_centre_pose(m, yaw=0.4), _centre_pose(m, yaw=-1.2, h=0.6)]):
+        whole, _ = cam.render(R_wc, p_wc, rng=frame_rng(3, k))
+        for count in (2, 3):
+            parts = [cam.render(R_wc, p_wc, rng=frame_rng(3, k), band=(i, count))[0] for i in range(count)]
+            assert [len(b) for b in parts] == [cam.band(i, count).row1 - cam.band(i, count).row0
+                                              for i in range(count)]
+            stacked = np.concatenate(parts)
+            assert stacked.shape == whole.shape
+            differ = np.abs(stacked.astype(int) - whole.astype(int)) > 0
+            assert differ.mean() < 1e-3, (count, differ.sum())  # a band one row off differs in most
+    with pytest.raises(CameraModelError, match="band"):
+        cam.band(2, 2)
+
+
+def test_render_worker_in_bands_matches_one_process():
+    m = CameraModel()
+    R_wc, p_wc = _centre_pose(m, yaw=0.8)
+    images = []
+    for n in (1, 2):
+        with RenderWorker("grasp_lab", 0, m, noise_seed=5, processes=n) as worker:
+            worker.submit(3, 0.1, R_wc, p_wc)
+            images.append(worker.collect(3))
+    assert images[0].gray.shape == images[1].gray.shape == (m.height, m.width)
+    assert images[1].frame_index == 3 and images[1].t_capture == pytest.approx(0.1)
+    assert (images[0].gray != images[1].gray).mean() < 1e-3
+    with pytest.raises(ValueError, match="processes"):
+        RenderWorker("grasp_lab", 0, m, processes=0)
 
 
 def test_render_worker_stops_on_exception():
