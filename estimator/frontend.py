@@ -146,7 +146,12 @@ class FrontendOptions:
     klt_window: int = 15
     """KLT window side [px] [15]."""
     klt_levels: int = 3
-    """KLT pyramid levels above the base image [3]."""
+    """KLT pyramid levels above the base image without a rotation prior [3] (15 px window: ~100 px of flow)."""
+    klt_levels_with_prior: int = 2
+    """... and with the gyro's rotation prior seeding the flow [2]: only the translation's flow is left to
+    find. Measured on the bench_frontend sequence: 5.8 -> 5.1 ms CPU, epipolar error unchanged."""
+    klt_levels_backward: int = 1
+    """Levels of the backward (forward-backward check) pass, which starts at the expected position [1]."""
     klt_iterations: int = 20
     """KLT iterations per level [20]."""
     klt_epsilon: float = 0.02
@@ -175,10 +180,16 @@ class FrontendOptions:
     """Use a given R_c1c0 to seed KLT and for the 2-point RANSAC [True]."""
     seed: int = 0
     """Seed of the 2-point RANSAC's sampler (deterministic results) [0]."""
+    opencv_threads: int | None = 1
+    """OpenCV worker threads of the whole process (``cv2.setNumThreads``), set when a Frontend is built; None
+    leaves OpenCV's choice [1]. Measured (bench_frontend, 2 cores): OpenCV's pool costs ~50 % more CPU per
+    frame (8.4 against 5.6 ms) for ~10 % less wall time, and in a flight the render processes hold the cores."""
 
     def __post_init__(self) -> None:
         ints = dict(max_features=self.max_features, grid_cols=self.grid_cols, grid_rows=self.grid_rows,
                     max_per_cell=self.max_per_cell, klt_levels=self.klt_levels + 1,
+                    klt_levels_with_prior=self.klt_levels_with_prior + 1,
+                    klt_levels_backward=self.klt_levels_backward + 1,
                     klt_iterations=self.klt_iterations, ransac_iterations_2pt=self.ransac_iterations_2pt)
         bad = [k for k, v in ints.items() if int(v) != v or v < 1]
         if bad:
@@ -241,6 +252,8 @@ class Frontend:
         o = options
         self._win = (o.klt_window, o.klt_window)
         self._criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, o.klt_iterations, o.klt_epsilon)
+        if o.opencv_threads is not None:
+            cv2.setNumThreads(int(o.opencv_threads))
         w, h = intrinsics.width, intrinsics.height
         self._cell_w, self._cell_h = w / o.grid_cols, h / o.grid_rows
         self._orb = cv2.ORB_create(edgeThreshold=_ORB_PATCH, patchSize=_ORB_PATCH)
@@ -352,19 +365,19 @@ class Frontend:
         o, cam = self.options, self.intrinsics
         p0 = s.uv.reshape(-1, 1, 2)
         pred = p0.copy()
-        flags = 0
+        flags, levels = 0, o.klt_levels
         if R is not None:
             rays = _homog(s.xy) @ R.T
             ahead = rays[:, 2] > 0.2
             pix = cam.distort_to_pixels(rays[ahead, :2] / rays[ahead, 2:3])
             pred[ahead, 0] = pix.astype(np.float32)
-            flags = cv2.OPTFLOW_USE_INITIAL_FLOW
+            flags, levels = cv2.OPTFLOW_USE_INITIAL_FLOW, o.klt_levels_with_prior
         p1, st1, err = cv2.calcOpticalFlowPyrLK(
-            s.pyramid, pyramid, p0, pred.copy(), winSize=self._win, maxLevel=o.klt_levels,
+            s.pyramid, pyramid, p0, pred.copy(), winSize=self._win, maxLevel=levels,
             criteria=self._criteria, flags=flags, minEigThreshold=o.klt_min_eig)
         back_init = (p1 + (p0 - pred)).astype(np.float32)
         p0b, st0, _ = cv2.calcOpticalFlowPyrLK(
-            pyramid, s.pyramid, p1, back_init, winSize=self._win, maxLevel=o.klt_levels,
+            pyramid, s.pyramid, p1, back_init, winSize=self._win, maxLevel=o.klt_levels_backward,
             criteria=self._criteria, flags=cv2.OPTFLOW_USE_INITIAL_FLOW, minEigThreshold=o.klt_min_eig)
         p1 = p1.reshape(-1, 2)
         b = o.border_px

@@ -156,8 +156,9 @@ def test_ces_stage_gives_fewer_tracks_and_no_wrong_ones(grasp_images, ces_images
     gyro = run(ces_images, gyro=True)
     err = all_pair_errors(gyro)
     assert len(err) == 0 or err.max() < 5e-3
-    # the control: without the uniqueness test the stripe ends are tracked, and some of them hop stripes
-    naive = run(ces_images, FrontendOptions(distinct_radius_px=0, min_eigenvalue=0.01))
+    # the control: without the uniqueness test the stripe ends are tracked, and some of them hop stripes (with a
+    # full-pyramid backward pass, which can hop back with them; the default one-level pass catches more hops)
+    naive = run(ces_images, FrontendOptions(distinct_radius_px=0, min_eigenvalue=0.01, klt_levels_backward=3))
     assert np.mean([len(f) for f in naive]) > n_ces
     assert all_pair_errors(naive).max() > 5e-3
 
