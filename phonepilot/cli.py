@@ -7,7 +7,7 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
-from phonepilot.config import CAMERAS, ESTIMATORS, EXPERIMENTS, ConfigError, FlightConfig
+from phonepilot.config import CAMERAS, ESTIMATORS, EXPERIMENTS, IMU_CALIBRATIONS, ConfigError, FlightConfig
 
 
 def _speed(text: str) -> float:
@@ -28,6 +28,10 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--estimator", choices=ESTIMATORS, help="state source for the controller (default truth)")
     f.add_argument("--camera", choices=CAMERAS, help="render (default) or landmarks (fast)")
     f.add_argument("--seed", type=int, help="run seed (default 0)")
+    f.add_argument("--imu-calibration", metavar="{sim,none,PATH}",
+                   help="the IMU scale/misalignment calibration the smoother applies: sim (default: the "
+                        "simulator's one-time calibration, written to the run folder's imu_calibration.json), "
+                        "none, or an imu_calibration.json file")
     f.add_argument("--no-motor-lag", action="store_true", help="ideal motors (no 30 ms lag)")
     f.add_argument("--config", type=Path, help="take every option from this JSON file (a run's config.json)")
     f.add_argument("--out", type=Path, help="run folder to create (default runs/<experiment>-...)")
@@ -47,6 +51,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "the end of the initial rest found in the IMU, else the first image)")
     e.add_argument("--latency", type=float, default=0.0, metavar="S",
                    help="frame processing latency to replay [s] (default 0; 0.02 replays a phonepilot flight)")
+    e.add_argument("--imu-calibration", metavar="{none,PATH}",
+                   help="an imu_calibration.json file to correct the IMU's scale/misalignment with, or none; "
+                        "default: the dataset's mav0/imu0/imu_calibration.json if present, else none")
     e.add_argument("--quiet", action="store_true", help="no progress or summary")
 
     r = sub.add_parser("report", help="rebuild report.html from a run folder")
@@ -63,6 +70,9 @@ def config_from_args(a: argparse.Namespace) -> FlightConfig:
                               ("camera", a.camera), ("seed", a.seed)) if v is not None}
     if a.no_motor_lag:
         over["motor_lag"] = False
+    if a.imu_calibration is not None:  # a file's path is recorded absolute, so config.json flies it again
+        c = a.imu_calibration
+        over["imu_calibration"] = c if c in IMU_CALIBRATIONS or not c else str(Path(c).absolute())
     config = replace(base, **over).validate()
     if a.speed is not None and config.experiment == "step":
         print("phonepilot: note: --speed is not used by the step experiment (raw setpoint jumps)", file=sys.stderr)
@@ -86,7 +96,8 @@ def main(argv: list[str] | None = None) -> int:
             return 0 if metrics["completed"] else 3
         if args.command == "estimate":
             from phonepilot.estimate import EstimateOptions, estimate
-            options = EstimateOptions(start_time=args.start_time, latency_s=args.latency, seed=args.seed)
+            options = EstimateOptions(start_time=args.start_time, latency_s=args.latency, seed=args.seed,
+                                      imu_calibration=args.imu_calibration)
             estimate(args.dataset, args.out, options, quiet=args.quiet)
             return 0
         if args.command == "report":

@@ -9,6 +9,7 @@ from pathlib import Path
 EXPERIMENTS = ("step", "figure8", "ces")
 ESTIMATORS = ("truth", "smoother")
 CAMERAS = ("render", "landmarks")
+IMU_CALIBRATIONS = ("sim", "none")  # or a file's path
 ROOM_OF = {"step": "grasp_lab", "figure8": "grasp_lab", "ces": "ces_stage"}
 MAX_SPEED = 3.0
 AUTOPILOT_HZ = 500  # the simulated autopilot's loop rate; physics_hz must be a multiple of it
@@ -43,6 +44,10 @@ class FlightConfig:
     """Physics rate [Hz]: a multiple of the autopilot's 500 Hz and of control_hz."""
     control_hz: int = 200
     """Phone control loop and phone IMU rate [Hz]."""
+    imu_calibration: str = "sim"
+    """The phone IMU's scale/misalignment calibration the smoother applies: sim (the simulator's one-time
+    calibration of this IMU, 0.1 % residual per entry, written to the run folder's imu_calibration.json),
+    none (readings used as they are), or the path of an imu_calibration.json file."""
 
     @property
     def room(self) -> str:
@@ -76,6 +81,15 @@ class FlightConfig:
         if not 50 <= self.control_hz <= 1000:
             raise ConfigError(f"control_hz must be in [50, 1000] Hz (setpoints carry millisecond stamps), "
                               f"got {self.control_hz}")
+        c = self.imu_calibration
+        if not isinstance(c, str) or not c:
+            raise ConfigError(f"imu_calibration must be sim, none or a file's path, got {c!r}")
+        if c not in IMU_CALIBRATIONS:
+            from estimator.imu_calibration import ImuCalibration, ImuCalibrationError
+            try:
+                ImuCalibration.load(c)
+            except ImuCalibrationError as e:
+                raise ConfigError(f"imu_calibration (sim, none or a file's path): {e}") from None
         if self.physics_hz % AUTOPILOT_HZ or self.physics_hz % self.control_hz:
             raise ConfigError(f"physics_hz ({self.physics_hz}) must be a multiple of the autopilot's "
                               f"{AUTOPILOT_HZ} Hz and of control_hz ({self.control_hz})")

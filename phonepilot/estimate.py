@@ -19,6 +19,9 @@ fixed-lag smoother at keyframes, the 200 Hz preintegration front), fed from the 
 - Schedule: a frame captured at t_c reaches the estimator before the first IMU sample at or after
   t_c + ``latency_s``, and never before the IMU has covered t_c (so that the smoother needs no extrapolation).
   latency_s = 0.02 replays a phonepilot flight's own schedule (its camera's processing latency).
+- IMU calibration: the IMU's scale/misalignment (``estimator.imu_calibration``) from ``--imu-calibration PATH``,
+  else from the dataset's ``mav0/imu0/imu_calibration.json`` when present (a phonepilot export writes one),
+  else none (``--imu-calibration none`` forces none). Every IMU sample is corrected to inv(M) y before use.
 - Options from the files: IMU noise densities and random walks from imu0/sensor.yaml; feature noise 0.5 px /
   fx; a keyframe every round(rate / 6) frames (6 Hz, the flight's 5 at 30 Hz).
 """
@@ -37,6 +40,8 @@ import numpy as np
 
 from estimator.datasets import EurocDataset, load_euroc
 from estimator.frontend import CameraIntrinsics, FrontendOptions
+from estimator.imu_calibration import FILE_NAME as IMU_CALIBRATION_FILE
+from estimator.imu_calibration import ImuCalibration
 from estimator.rest import RestOptions, gravity_attitude, rest_end
 from estimator.smoother_options import SmootherOptions
 from estimator.types import ImuSample, NavEstimate
@@ -67,6 +72,9 @@ class EstimateOptions:
     """Seed of the front end's random sampling (its 2-point RANSAC); 0 is the flight's."""
     rest: RestOptions = RestOptions()
     """Rest detection (estimator.rest)."""
+    imu_calibration: str | None = None
+    """The IMU's scale/misalignment calibration: the path of an imu_calibration.json file, "none", or None (the
+    dataset's mav0/imu0/imu_calibration.json if present, else none)."""
 
     def validate(self) -> "EstimateOptions":
         if self.start_time is not None and not (math.isfinite(self.start_time) and self.start_time >= 0):
@@ -75,6 +83,9 @@ class EstimateOptions:
             raise ValueError(f"--latency must be in [0, 1] s, got {self.latency_s!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"--seed must be a non-negative integer, got {self.seed!r}")
+        c = self.imu_calibration
+        if c is not None and (not isinstance(c, str) or not c):
+            raise ValueError(f"--imu-calibration must be none or a file's path, got {c!r}")
         return self
 
 
@@ -107,6 +118,8 @@ class EstimateRun:
     wall_s: float
     options: SmootherOptions = field(repr=False)
     """The smoother's options used (from the dataset's calibration)."""
+    imu_calibration: dict | None = None
+    """The IMU calibration applied (see :func:`resolve_imu_calibration`)."""
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -181,8 +194,27 @@ def choose_start(ds: EurocDataset, t_imu: np.ndarray, t_img: np.ndarray, gt: Pos
     return {"t_s": t, "how": how, "rest_end_s": r, "static_until_s": static_until}
 
 
-def initial_state(ds: EurocDataset, t_imu: np.ndarray, gt: PoseTrajectory | None, start: dict) -> NavEstimate:
-    """The state the estimate starts from (see the module docstring); biases zero (the rest gives them)."""
+def resolve_imu_calibration(mav0: Path, choice: str | None) -> tuple[ImuCalibration | None, dict]:
+    """The calibration to apply and how it was chosen: choice a file's path, "none", or None (the dataset's
+    ``mav0/imu0/imu_calibration.json`` if present). Returns (calibration or None, {"how": "option" | "dataset"
+    | "none", "path", and the file's fields}); raises ImuCalibrationError (a ValueError) for a bad file."""
+    if choice == "none":
+        return None, {"how": "none", "path": None}
+    if choice is None:
+        path = Path(mav0) / "imu0" / IMU_CALIBRATION_FILE
+        if not path.exists():
+            return None, {"how": "none", "path": None}
+        how = "dataset"
+    else:
+        path, how = Path(choice), "option"
+    cal = ImuCalibration.load(path)
+    return cal, {"how": how, "path": str(path.resolve()), **cal.to_dict()}
+
+
+def initial_state(ds: EurocDataset, t_imu: np.ndarray, gt: PoseTrajectory | None, start: dict,
+                  imu_calibration: ImuCalibration | None = None) -> NavEstimate:
+    """The state the estimate starts from (see the module docstring); biases zero (the rest gives them).
+    imu_calibration: corrects the accelerometer before gravity gives the attitude (no ground truth)."""
     t = start["t_s"]
     if gt is not None:
         s = interpolate(gt, np.array([t]))
@@ -190,7 +222,10 @@ def initial_state(ds: EurocDataset, t_imu: np.ndarray, gt: PoseTrajectory | None
     static = t_imu < start["static_until_s"]
     if static.sum() < 10:  # no rest found: the first 0.5 s, assumed roughly level
         static = t_imu <= t_imu[0] + 0.5
-    return NavEstimate(t, gravity_attitude(ds.imu.accel_b[static]), np.zeros(3), np.zeros(3))
+    acc = ds.imu.accel_b[static]
+    if imu_calibration is not None:
+        acc = imu_calibration.apply(acc, np.zeros_like(acc))[0]
+    return NavEstimate(t, gravity_attitude(acc), np.zeros(3), np.zeros(3))
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -199,20 +234,22 @@ def initial_state(ds: EurocDataset, t_imu: np.ndarray, gt: PoseTrajectory | None
 def run_estimate(ds: EurocDataset, options: EstimateOptions = EstimateOptions(),
                  progress: Callable[[float, float], None] | None = None) -> EstimateRun:
     """Run the VIO on a loaded dataset. progress(t, T) is called about every second of data.
-    Raises DatasetError (an image unreadable or of the wrong size), ValueError (no data after the start)."""
+    Raises DatasetError (an image unreadable or of the wrong size), ValueError (no data after the start, a bad
+    IMU calibration file)."""
     from phonepilot.estimators import SmootherStateSource  # heavy (GTSAM, OpenCV): only when running
 
     options.validate()
+    calibration, calibration_info = resolve_imu_calibration(ds.root, options.imu_calibration)
     t0_ns = int(ds.imu.t_ns[0])
     t_imu = (ds.imu.t_ns - t0_ns) * 1e-9
     t_img = (ds.images.t_ns - t0_ns) * 1e-9
     gt = imu_groundtruth(ds, t0_ns)
     start = choose_start(ds, t_imu, t_img, gt, options)
-    init = initial_state(ds, t_imu, gt, start)
+    init = initial_state(ds, t_imu, gt, start, calibration)
     start["initial"] = "groundtruth" if gt is not None else "gravity"
     sm_opts = smoother_options(ds)
     source = SmootherStateSource(init, camera_intrinsics(ds), sm_opts, start_time=start["t_s"], images=True,
-                                 frontend_options=FrontendOptions(seed=options.seed))
+                                 frontend_options=FrontendOptions(seed=options.seed), imu_calibration=calibration)
     wall0 = time.perf_counter()
     n_img, j, fed_t = len(t_img), 0, -math.inf
     front_t, front_p, front_v, front_R = [], [], [], []
@@ -258,7 +295,7 @@ def run_estimate(ds: EurocDataset, options: EstimateOptions = EstimateOptions(),
     counts = {"frames": n_img, "frames_used": len(rec["timing"]["frontend_ms"]),  # through the front end
               "frames_after_imu_end": int(n_img - j), "imu_samples": len(t_imu), "keyframes": len(keyframes),
               "resets": int(rec["health"].get("resets", 0))}
-    return EstimateRun(t0_ns, start, keyframes, front, gt, rec, counts, wall, sm_opts)
+    return EstimateRun(t0_ns, start, keyframes, front, gt, rec, counts, wall, sm_opts, calibration_info)
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -307,7 +344,12 @@ def compute_metrics(run: EstimateRun) -> dict:
     timing.update(wall_s=run.wall_s, realtime_factor=data_s / run.wall_s if run.wall_s > 0 else None)
     health = {k: v for k, v in run.records["health"].items()}
     return {"schema_version": SCHEMA_VERSION, "estimation": est, "timing": timing, "counts": dict(run.counts),
-            "start": _absolute_start(run), "health": health}
+            "start": _absolute_start(run), "health": health, "imu_calibration": _calibration_summary(run)}
+
+
+def _calibration_summary(run: EstimateRun) -> dict | None:
+    c = run.imu_calibration
+    return None if c is None else {k: c.get(k) for k in ("how", "path", "source", "residual_std")}
 
 
 def _absolute_start(run: EstimateRun) -> dict:
@@ -373,7 +415,7 @@ def write_estimate_folder(out: Path, dataset: Path, ds: EurocDataset, options: E
                "world_frame": ds.world_frame, "options": asdict(options),
                "smoother": asdict(run.options), "camera": {"width": ds.cam.width, "height": ds.cam.height,
                                                            "rate_hz": ds.cam.rate_hz},
-               "run": {"argv": sys.argv, **_versions()}}
+               "imu_calibration": run.imu_calibration, "run": {"argv": sys.argv, **_versions()}}
         atomic_write_text(tmp / "config.json", json.dumps(_clean(cfg), indent=2) + "\n")
         atomic_write_text(tmp / "metrics.json", json.dumps(_clean(metrics), indent=2) + "\n")
 
@@ -402,6 +444,9 @@ def format_summary(metrics: dict) -> str:
     c, tm = metrics["counts"], metrics["timing"]
     lines = [f"frames {c['frames']} (used {c['frames_used']}), keyframes {c['keyframes']}, resets {c['resets']}; "
              f"start {metrics['start']['how']} at {metrics['start']['t_s']:.2f} s"]
+    cal = metrics.get("imu_calibration")
+    if cal is not None:
+        lines.append(_calibration_line(cal))
     e = metrics["estimation"]
     if e is None:
         lines.append("no ground truth: no accuracy")
@@ -419,6 +464,13 @@ def format_summary(metrics: dict) -> str:
     return "\n".join(lines)
 
 
+def _calibration_line(info: dict) -> str:
+    if info["how"] == "none":
+        return "IMU calibration: none (readings used as they are)"
+    where = "the dataset's" if info["how"] == "dataset" else "--imu-calibration"
+    return f"IMU calibration: {where} {info['path']} (source: {info.get('source') or 'not stated'})"
+
+
 def estimate(dataset: Path, out: Path | None = None, options: EstimateOptions = EstimateOptions(),
              quiet: bool = False) -> tuple[Path, dict]:
     """Load the dataset, run the VIO, write the output folder; returns (folder, metrics). Nothing is written
@@ -427,6 +479,9 @@ def estimate(dataset: Path, out: Path | None = None, options: EstimateOptions = 
     out = Path(out) if out is not None else default_out_for(dataset)
     check_can_create(out)
     ds = load_euroc(dataset)
+    if not quiet:  # which calibration, before the long run (a bad file fails here, before any work)
+        _, info = resolve_imu_calibration(ds.root, options.imu_calibration)
+        print(f"phonepilot estimate: {_calibration_line(info)}", file=sys.stderr)
     run = run_estimate(ds, options, None if quiet else print_progress)
     if not quiet and sys.stderr.isatty():
         sys.stderr.write("\n")

@@ -14,6 +14,7 @@ from control import so3
 from control.params import GRAVITY
 from estimator.front import PreintegrationFront
 from estimator.frontend import CameraIntrinsics, Frontend, FrontendOptions
+from estimator.imu_calibration import ImuCalibration
 from estimator.smoother import Smoother, SmootherOptions
 from estimator.types import FeatureFrame, ImuSample, NavEstimate
 from phonepilot.failsafe import DivergenceMonitor, FailsafeOptions
@@ -32,11 +33,15 @@ class SmootherStateSource:
 
     def __init__(self, initial: NavEstimate, camera_model, options: SmootherOptions = SmootherOptions(),
                  start_time: float = 0.0, images: bool = False, frontend_options: FrontendOptions | None = None,
-                 failsafe: FailsafeOptions = FailsafeOptions()):
+                 failsafe: FailsafeOptions = FailsafeOptions(), imu_calibration: ImuCalibration | None = None):
         """camera_model: the simulator's CameraModel, or (a dataset's camera) an estimator CameraIntrinsics,
         whose rotation in the body is then options.T_bc's. images: frames are rendered images (through the
         front end, with a gyro prior) rather than the landmark camera's tracks. frontend_options: the front
-        end's (default FrontendOptions()). failsafe: thresholds of the divergence checks (``diverged``)."""
+        end's (default FrontendOptions()). failsafe: thresholds of the divergence checks (``diverged``).
+        imu_calibration: the IMU's measured scale/misalignment; every sample is corrected to inv(M) y on
+        arrival (:meth:`on_imu`), before the static initialisation, the smoother, the front and the front
+        end's gyro prior see it (the biases estimated are then inv(M) b). None: readings used as they are."""
+        self.imu_calibration = imu_calibration
         self.model = camera_model
         self.images = images
         if isinstance(camera_model, CameraIntrinsics):
@@ -71,6 +76,8 @@ class SmootherStateSource:
                 "health": dict(self.smoother.health), "recording": self.smoother.recorded}
 
     def on_imu(self, s: ImuSample) -> StateEstimate:
+        if self.imu_calibration is not None:  # the one place the calibration is applied
+            s = ImuSample(s.t, *self.imu_calibration.apply(s.accel_b, s.gyro_b))
         if not self.smoother.initialized:
             if s.t < self.start_time:  # on the pad, motors off: static, the IMU reads its biases
                 self._static.append((np.asarray(s.accel_b, float), np.asarray(s.gyro_b, float)))

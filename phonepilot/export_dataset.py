@@ -8,6 +8,9 @@ times go through integer nanoseconds, round(t * 1e9)).
 
 The ground-truth bias columns hold the IMU's true biases when the log has them (``imu_b_g``, ``imu_b_a``, (N, 3)),
 zeros otherwise (the flight log does not record them today).
+
+With a calibration given, ``mav0/imu0/imu_calibration.json`` holds the IMU's scale/misalignment as a user
+measured it once (``estimator.imu_calibration``); ``phonepilot estimate`` applies it when present.
 """
 from __future__ import annotations
 
@@ -19,6 +22,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from estimator.imu_calibration import FILE_NAME as IMU_CALIBRATION_FILE
+from estimator.imu_calibration import ImuCalibration
 from sim.camera import CameraImage, CameraModel
 from sim.imu import ImuOptions
 
@@ -45,6 +50,8 @@ Frames (differ from EuRoC's, nothing converted):
 - ground truth: simulated truth of the body pose q_RS (body -> world, w x y z), position p_RS_R and velocity
   v_RS_R in W; bias columns: the IMU's true biases if logged, else zeros.
 - imu0: the phone IMU, specific force and rate means over each {dt_ms:.1f} ms interval ending at the timestamp.
+  Raw readings y = M x + b + n; imu0/imu_calibration.json (if present) holds M_a, M_g as a user measured them
+  once (corrected reading = inv(M) y).
 Timestamps: simulation time in nanoseconds from the flight's start.
 Camera: pinhole, radial-tangential (OpenCV k1 k2 p1 p2), pixel (0, 0) is the centre of the top-left pixel.
 """
@@ -128,7 +135,8 @@ class FrameRecorder:
 
 
 def export_euroc(out_dir: str | os.PathLike[str], log: dict, images: list[tuple[float, np.ndarray]],
-                 camera_model: CameraModel, imu_options: ImuOptions, overwrite: bool = False) -> Path:
+                 camera_model: CameraModel, imu_options: ImuOptions, overwrite: bool = False,
+                 imu_calibration: ImuCalibration | None = None) -> Path:
     """Write a flight as an EuRoC ASL folder ``out_dir/mav0/...`` plus ``out_dir/README.txt``; returns out_dir.
 
     log: the flight's arrays (``FlightResult.log``): ``t`` (N,) [s], ``imu_accel_b``, ``imu_gyro_b`` (N, 3),
@@ -137,6 +145,7 @@ def export_euroc(out_dir: str | os.PathLike[str], log: dict, images: list[tuple[
     imu_options: the phone IMU's noise densities; the IMU rate written is the log's (median spacing).
     The folder is staged next to out_dir and renamed into place, so a reader never sees half an export.
     out_dir must not exist unless overwrite=True (then it is replaced). Raises ExportError on bad input.
+    imu_calibration: written as mav0/imu0/imu_calibration.json when given.
     """
     out = Path(out_dir)
     if out.exists() and not overwrite:
@@ -176,6 +185,8 @@ def export_euroc(out_dir: str | os.PathLike[str], log: dict, images: list[tuple[
         (mav0 / "body.yaml").write_text("comment: FRD body = IMU frame (phonepilot)\n")
         (mav0 / "cam0" / "sensor.yaml").write_text(camera_yaml(camera_model))
         (mav0 / "imu0" / "sensor.yaml").write_text(imu_yaml(imu_options, rate_hz))
+        if imu_calibration is not None:
+            imu_calibration.save(mav0 / "imu0" / IMU_CALIBRATION_FILE)
         (mav0 / "state_groundtruth_estimate0" / "sensor.yaml").write_text(groundtruth_yaml())
         rows = _fmt(np.hstack([gyro, acc]))
         (mav0 / "imu0" / "data.csv").write_text(

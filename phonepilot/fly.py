@@ -7,6 +7,7 @@ import math
 import platform
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Callable
 
@@ -18,6 +19,8 @@ from evaluation.flight_metrics import (estimation_metrics, position_covariance_w
                                        timing_metrics, tracking_metrics)
 from evaluation.report import format_summary_table, write_report
 from evaluation.trajectory import PoseTrajectory, rots_to_quats, write_tum
+from estimator.imu_calibration import FILE_NAME as IMU_CALIBRATION_FILE
+from estimator.imu_calibration import ImuCalibration
 from phonepilot.config import FlightConfig
 from phonepilot.experiments import build_mission
 from phonepilot.run_folder import OutputError, check_can_create, staged_folder
@@ -25,6 +28,7 @@ from phonepilot.runner import PHASES, LockstepFlight
 from phonepilot.seeds import sensor_rng
 from sim.camera import CameraModel
 from sim.camera_sources import LandmarkSource, RenderedSource
+from sim.imu import ImuModel, ImuOptions
 from sim.world import build_room
 
 SCHEMA_VERSION = 1
@@ -39,6 +43,25 @@ def _camera_factory(config: FlightConfig, model: CameraModel):
             return LandmarkSource(room, model, int(sensor_rng(seed, "camera").integers(2**31)))
         return RenderedSource(room_name, seed, model, int(sensor_rng(seed, "camera").integers(2**31)))
     return make
+
+
+def sim_imu_calibration(seed: int, control_hz: int = 200) -> ImuCalibration:
+    """The simulator's one-time calibration of the flight's phone IMU: its true A_a, A_g (the phone IMU
+    rebuilt as :class:`phonepilot.runner.LockstepFlight` builds it: default ImuOptions at control_hz, generator
+    sensor_rng(seed, "phone_imu")) plus the residual error of :meth:`sim.imu.ImuModel.calibration`, drawn from
+    sensor_rng(seed, "imu_calibration")."""
+    imu = ImuModel(replace(ImuOptions(), rate_hz=float(control_hz)), sensor_rng(seed, "phone_imu"))
+    m = imu.calibration(sensor_rng(seed, "imu_calibration"))
+    return ImuCalibration(m.M_a, m.M_g, source=f"phonepilot simulator, seed {seed}", residual_std=m.residual_std)
+
+
+def imu_calibration_of(config: FlightConfig) -> ImuCalibration | None:
+    """The calibration config.imu_calibration names: the simulator's (sim), None (none), or the file's."""
+    if config.imu_calibration == "none":
+        return None
+    if config.imu_calibration == "sim":
+        return sim_imu_calibration(config.seed, config.control_hz)
+    return ImuCalibration.load(config.imu_calibration)
 
 
 def run_flight(config: FlightConfig, progress: Callable[[float, float], None] | None = None,
@@ -66,7 +89,8 @@ def run_flight(config: FlightConfig, progress: Callable[[float, float], None] | 
         from phonepilot.estimators import SmootherStateSource
         state_source = partial(SmootherStateSource, camera_model=model,
                                options=SmootherOptions(record_graph=record_graph),
-                               start_time=mission.phase_window("takeoff")[0], images=config.camera == "render")
+                               start_time=mission.phase_window("takeoff")[0], images=config.camera == "render",
+                               imu_calibration=imu_calibration_of(config))
     flight = LockstepFlight(
         mission, config.seed, params=params,
         room_builder=lambda c, seed: build_room(c, config.room, seed),
@@ -162,6 +186,7 @@ def compute_metrics(config: FlightConfig, mission, result) -> dict:
     m = {"schema_version": SCHEMA_VERSION, "experiment": config.experiment,
          "speed": config.speed if config.experiment != "step" else None,
          "estimator": config.estimator, "camera": config.camera, "seed": config.seed,
+         "imu_calibration": config.imu_calibration,
          "completed": bool(result.completed), "crashed": bool(result.crashed),
          "status": _status(result), "failsafe": getattr(result, "failsafe", "") or None,
          "sim_duration_s": float(result.sim_duration_s), "wall_s": float(result.wall_s),
@@ -206,6 +231,9 @@ def write_run_folder(out: Path, config: FlightConfig, mission, result, images, r
                     "run": {"python": platform.python_version(), "command": " ".join(sys.argv),
                             "phonepilot": _version()}})
         atomic_write_text(tmp / "config.json", json.dumps(cfg, indent=2, default=_json_default) + "\n")
+        calibration = imu_calibration_of(config)
+        if calibration is not None:  # the one a smoother applies (also written on truth runs; none: no file)
+            calibration.save(tmp / IMU_CALIBRATION_FILE)
         gt = PoseTrajectory(L["t"], L["vicon_p"], L["vicon_q"])
         truth = PoseTrajectory(L["t"], L["p_w"], L["q_wxyz"], L["v_w"])
         sp = PoseTrajectory(L["t"], L["p_d"], L["q_d"], L["v_d"])
@@ -240,8 +268,8 @@ def write_run_folder(out: Path, config: FlightConfig, mission, result, images, r
     return metrics
 
 
-RUN_FOLDER_FILES = ("config.json", "metrics.json", "groundtruth.tum", "truth.tum", "setpoint.tum",
-                    "estimate_control.tum", "estimate_vio.tum", "flight.npz", "report.html")
+RUN_FOLDER_FILES = ("config.json", "metrics.json", IMU_CALIBRATION_FILE, "groundtruth.tum", "truth.tum",
+                    "setpoint.tum", "estimate_control.tum", "estimate_vio.tum", "flight.npz", "report.html")
 
 
 def _write_recording(path: Path, L: dict, images, room, model) -> None:
@@ -321,8 +349,9 @@ def fly(config: FlightConfig, out: Path, rerun_path: Path | None = None, quiet: 
     metrics = write_run_folder(out, config, mission, result, images, room, model, rerun_path)
     if export_dir is not None:
         from phonepilot.export_dataset import export_euroc
-        from sim.imu import ImuOptions
-        export_euroc(export_dir, result.log, recorder.images, model, ImuOptions())
+        # the dataset carries the simulated IMU's own calibration file, whatever this flight applied
+        export_euroc(export_dir, result.log, recorder.images, model, ImuOptions(),
+                     imu_calibration=sim_imu_calibration(config.seed, config.control_hz))
     if not quiet:
         print(format_summary_table(metrics))
         print(f"run folder: {out}  ({time.perf_counter() - t0:.1f} s)")

@@ -5,6 +5,9 @@
 
 Densities follow the Kalibr convention: white noise per sample = density / sqrt(dt),
 bias random-walk step per sample = density * sqrt(dt).
+
+:meth:`ImuModel.calibration` is what a user's one-time calibration measures of A_a, A_g (the estimator reads
+it as ``estimator.imu_calibration.ImuCalibration``; sim/ does not import estimator/, so it returns plain arrays).
 """
 from __future__ import annotations
 
@@ -48,6 +51,22 @@ class ImuOptions:
         return ImuOptions(rate_hz, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
 
+CALIBRATION_RESIDUAL_STD = 1e-3
+"""Error per entry of a user's one-time calibration of A [-] (0.1 %): the conservative end of the 0.05-0.1 %
+that a six-position accelerometer calibration on a table and a gyro calibration by known rotations leave on an
+MPU-6500 class IMU, five times below the uncalibrated 0.5 % (ImuOptions.scale_misalignment)."""
+
+
+@dataclass(frozen=True, eq=False)
+class ImuCalibrationMeasurement:
+    """A one-time calibration of the scale/misalignment matrices: M_a, M_g (3, 3) [-] are the measured A_a,
+    A_g (y = M x + b + n), off the true ones by independent N(0, residual_std) errors per entry."""
+
+    M_a: np.ndarray
+    M_g: np.ndarray
+    residual_std: float
+
+
 @dataclass
 class ImuSample:
     """One IMU reading. t [s] capture time; accel_b [m/s^2] specific force; gyro_b [rad/s]."""
@@ -75,6 +94,17 @@ class ImuModel:
         self._walk_g = o.gyro_bias_walk * math.sqrt(self.dt)
         self._extra_a = self._extra_g = np.empty((0, 3))
         self._k = 0
+
+    def calibration(self, rng: np.random.Generator,
+                    residual_std: float = CALIBRATION_RESIDUAL_STD) -> ImuCalibrationMeasurement:
+        """What a user measures once of this IMU's A_a, A_g: the true matrices plus N(0, residual_std) per
+        entry [-] (default CALIBRATION_RESIDUAL_STD, 0.1 %), drawn from ``rng`` (the calibration's own
+        generator, so the IMU's noise stream does not move). residual_std = 0 gives the exact matrices."""
+        if not (math.isfinite(residual_std) and residual_std >= 0):
+            raise ValueError(f"residual_std must be a finite number >= 0, got {residual_std!r}")
+        M_a = self.A_a + rng.normal(0.0, residual_std, (3, 3))
+        M_g = self.A_g + rng.normal(0.0, residual_std, (3, 3))
+        return ImuCalibrationMeasurement(M_a, M_g, float(residual_std))
 
     def _next_block(self, n: int = 512) -> None:
         """Draw the next n samples' noise at once: biases walk (cumulative sums), white noise on top."""
