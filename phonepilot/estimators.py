@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import time
 from collections import deque
+from dataclasses import replace
 
 import numpy as np
 
@@ -15,6 +16,7 @@ from control.params import GRAVITY
 from estimator.front import PreintegrationFront
 from estimator.frontend import CameraIntrinsics, Frontend, FrontendOptions
 from estimator.imu_calibration import ImuCalibration
+from estimator.rest import gravity_attitude
 from estimator.smoother import Smoother, SmootherOptions
 from estimator.types import FeatureFrame, ImuSample, NavEstimate
 from phonepilot.failsafe import DivergenceMonitor, FailsafeOptions
@@ -22,14 +24,27 @@ from phonepilot.phone import StateEstimate
 from phonepilot.vio_data import intrinsics_of
 
 
+def static_attitude(accel_b: np.ndarray, yaw: float) -> np.ndarray:
+    """R_wb (3, 3) at rest: roll and pitch from the mean specific force accel_b (3,) [m/s^2] (gravity alignment),
+    yaw [rad] the pad's known heading (the world frame's definition)."""
+    roll, pitch, _ = so3.euler_zyx(gravity_attitude(accel_b))
+    return so3.from_euler_zyx(roll, pitch, yaw)
+
+
 class SmootherStateSource:
     """The GTSAM fixed-lag smoother at the keyframes, carried to every IMU sample by the preintegration front.
 
-    Starts from the pad's known pose at rest (as a user places the vehicle): until ``start_time`` (the
-    take-off) the vehicle sits on the pad with its motors off: the mean IMU readings there give the initial gyro
-    and accelerometer biases (static initialisation, with the pad's attitude), and the smoother starts then. Takes the landmark camera's
+    Starts from the pad's known position and yaw (as a user places the vehicle): until ``start_time`` (the
+    take-off) the vehicle sits on the pad with its motors off; the mean IMU readings there give roll and pitch
+    (gravity alignment) and the gyro bias, the accelerometer bias starts at zero (at rest it cannot be told from a
+    tilt; the prior's tilt sigma ``tilt_sigma`` covers it), and the smoother starts then with zero velocity
+    (``initial.R_wb`` is used only for its yaw, and as a whole only if under 0.5 s of rest was seen). Takes the
+    landmark camera's
     observations (pixels, converted to normalised coordinates with the camera model) or rendered images,
     which go through the OpenCV front end with the gyro's rotation between frames as its prior."""
+
+    tilt_sigma = 0.05 / GRAVITY
+    """Initial roll/pitch sigma [rad]: the phone IMU's accelerometer turn-on bias (0.05 m/s^2) over g."""
 
     def __init__(self, initial: NavEstimate, camera_model, options: SmootherOptions = SmootherOptions(),
                  start_time: float = 0.0, images: bool = False, frontend_options: FrontendOptions | None = None,
@@ -84,13 +99,16 @@ class SmootherStateSource:
                 i = self._initial
                 return StateEstimate(s.t, i.p_w, i.v_w, i.R_wb, None)
             i = self._initial
-            b_a, b_g = i.b_a, i.b_g
-            if len(self._static) >= 100:  # at least 0.5 s at rest: take the biases from the means
+            R_wb, b_a, b_g, sigmas = i.R_wb, i.b_a, i.b_g, None
+            if len(self._static) >= 100:  # at least 0.5 s at rest: the estimator's own tilt and gyro bias
                 acc = np.mean([a for a, _ in self._static[20:]], axis=0)  # skip the first 0.1 s
                 b_g = np.mean([g for _, g in self._static[20:]], axis=0)
-                b_a = acc - i.R_wb.T @ np.array([0.0, 0.0, -GRAVITY])
-            self._initial = NavEstimate(s.t, i.R_wb, i.p_w, i.v_w, b_a, b_g)
-            self.smoother.initialize(self._initial)
+                R_wb = static_attitude(acc, so3.euler_zyx(i.R_wb)[2])
+                b_a = np.zeros(3)  # at rest a bias is a tilt: the flight's attitude changes tell them apart
+                p = self.smoother.options.prior
+                sigmas = replace(p, rotation=max(p.rotation, self.tilt_sigma))
+            self._initial = NavEstimate(s.t, R_wb, i.p_w, i.v_w, b_a, b_g)
+            self.smoother.initialize(self._initial, sigmas)
             self.monitor = DivergenceMonitor(s.t, self.failsafe_options)
             self._t_prev_imu = s.t
             self.front.add_imu(s)
