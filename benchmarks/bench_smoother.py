@@ -1,7 +1,12 @@
 """The VIO smoother: ms per keyframe update (covariance included) and per camera frame, on a lockstep
 figure-8 (0.9 m/s by default, default phone IMU, 0.5 px landmark camera), from the ground at 2.9 s to 28 s. Prints JSON.
 
-Run: python benchmarks/bench_smoother.py [--keyframe-every K]
+With --extrinsic and/or --time-offset the same recording is run twice, the calibration options off and on, and
+both results print side by side ("off", "on"), with the calibration estimates of the "on" run. --wrong-extrinsic
+DEG MM starts both runs from a T_bc off by DEG (about (1, 1, 1)/sqrt(3) in the body) and MM (along (1, -1, 1)/sqrt(3));
+--inject-time-offset S shifts every frame stamp by -S (t_imu = t_camera + S).
+
+Run: python benchmarks/bench_smoother.py [--keyframe-every K] [--extrinsic] [--time-offset]
 """
 from __future__ import annotations
 
@@ -16,7 +21,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from control import so3  # noqa: E402
 from estimator.smoother import Smoother, SmootherOptions  # noqa: E402
+from estimator.types import FeatureFrame  # noqa: E402
 from evaluation.flight_metrics import nees as position_nees, position_covariance_world  # noqa: E402
 from estimator.smoother_smart import SmartSmoother  # noqa: E402
 from phonepilot.vio_data import fly, truth  # noqa: E402
@@ -28,20 +35,23 @@ def position_rmse(out) -> np.ndarray:
     e = np.array([est.p_w - tru.p_w for est, tru in out])
     return np.sqrt(np.mean(e ** 2, axis=0))
 
-def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--keyframe-every", type=int, default=SmootherOptions().keyframe_every)
-    ap.add_argument("--window-s", type=float, default=SmootherOptions().window_s)
-    ap.add_argument("--no-covariance", action="store_true")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--smart", action="store_true", help="smart projection factors instead of landmarks")
-    ap.add_argument("--speed", type=float, default=0.9, help="figure-8 peak speed [m/s]")
-    args = ap.parse_args()
-    data = fly(False, 28.0, seed=args.seed, speed=args.speed)
+def perturbed_T_bc(T_bc: np.ndarray, deg: float, mm: float) -> np.ndarray:
+    """T_bc (4, 4) rotated by deg about (1, 1, 1)/sqrt(3) (body frame) and moved by mm along (1, -1, 1)/sqrt(3)."""
+    T = np.array(T_bc, float)
+    T[:3, :3] = so3.exp(np.radians(deg) * np.ones(3) / np.sqrt(3)) @ T[:3, :3]
+    T[:3, 3] += 1e-3 * mm * np.array([1.0, -1.0, 1.0]) / np.sqrt(3)
+    return T
+
+
+def shift_frames(data: dict, t_d: float) -> dict:
+    """The recording with every frame stamp moved to t - t_d (a camera clock t_d behind the IMU's)."""
+    return dict(data, frames=[FeatureFrame(f.t - t_d, f.track_ids, f.uv, f.xy, descriptors=f.descriptors)
+                              for f in data["frames"]])
+
+
+def run(data: dict, sm: Smoother) -> dict:
+    """Replay the recording into the smoother from 2.9 s; timings (CPU), accuracy, NEES."""
     log, imu = data["log"], data["imu"]
-    opts = replace(SmootherOptions(), keyframe_every=args.keyframe_every, window_s=args.window_s,
-                   covariance=not args.no_covariance)
-    sm = SmartSmoother(opts) if args.smart else Smoother(opts)
     k0 = int(round(2.9 * 200))
     for s in imu[:k0 + 1]:
         sm.add_imu(s)
@@ -67,15 +77,64 @@ def main() -> None:
     kf = [(est, tru) for est, tru in out if est.cov is not None]  # position NEES at the keyframes
     nees = position_nees(np.array([e.p_w - t.p_w for e, t in kf]).reshape(-1, 3), position_covariance_world(
         np.array([e.R_wb for e, _ in kf]).reshape(-1, 3, 3), np.array([e.cov for e, _ in kf]).reshape(-1, 9, 9)))
-    print(json.dumps({
-        "vision": "smart" if args.smart else "landmarks", "seed": args.seed, "speed_mps": args.speed, "keyframe_every": opts.keyframe_every, "window_s": opts.window_s,
+    res = {
         "backend_keyframe_ms": {"median": float(np.median(kf_ms)), "p99": float(np.percentile(kf_ms, 99))},
         "backend_ms_per_frame_mean": float(np.mean(frame_ms)),
         "keyframes": len(kf_ms), "frames": len(frame_ms), "cpu_s": cpu,
         "position_rmse_m": dict(zip("xyz", rmse.round(4).tolist())),
-        "resets": sm.health["resets"], "covariance": opts.covariance,
+        "resets": sm.health["resets"],
         "nees_position_mean": float(np.mean(nees)) if len(nees) else None,
-    }, indent=1))
+    }
+    if "calibration" in sm.health:
+        c = sm.calibration()
+        res["calibration"] = {"T_bc": c.T_bc.tolist(), "t_d_s": c.t_d,
+                              "T_bc_sigma": None if c.T_bc_sigma is None else c.T_bc_sigma.round(5).tolist(),
+                              "t_d_sigma_s": c.t_d_sigma}
+    return res
+
+
+def calibration_errors(T_true: np.ndarray, t_d_true: float, res: dict) -> dict:
+    """Rotation [deg], translation [mm] and time offset [ms] errors of a run's calibration estimates."""
+    c = res.get("calibration")
+    if c is None:
+        return {"T_bc_rotation_error_deg": None, "T_bc_translation_error_mm": None, "t_d_error_ms": None}
+    T = np.array(c["T_bc"])
+    return {"T_bc_rotation_error_deg": float(np.degrees(so3.angle_between(T[:3, :3], T_true[:3, :3]))),
+            "T_bc_translation_error_mm": float(1e3 * np.linalg.norm(T[:3, 3] - T_true[:3, 3])),
+            "t_d_error_ms": float(1e3 * (c["t_d_s"] - t_d_true))}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--keyframe-every", type=int, default=SmootherOptions().keyframe_every)
+    ap.add_argument("--window-s", type=float, default=SmootherOptions().window_s)
+    ap.add_argument("--no-covariance", action="store_true")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--smart", action="store_true", help="smart projection factors instead of landmarks")
+    ap.add_argument("--speed", type=float, default=0.9, help="figure-8 peak speed [m/s]")
+    ap.add_argument("--extrinsic", action="store_true", help="also run with estimate_extrinsic on")
+    ap.add_argument("--time-offset", action="store_true", help="also run with estimate_time_offset on")
+    ap.add_argument("--wrong-extrinsic", type=float, nargs=2, default=(0.0, 0.0), metavar=("DEG", "MM"))
+    ap.add_argument("--inject-time-offset", type=float, default=0.0, metavar="S")
+    args = ap.parse_args()
+    data = fly(False, 28.0, seed=args.seed, speed=args.speed)
+    opts = replace(SmootherOptions(), keyframe_every=args.keyframe_every, window_s=args.window_s,
+                   covariance=not args.no_covariance)
+    T_true = opts.T_bc
+    opts = replace(opts, T_bc=perturbed_T_bc(T_true, *args.wrong_extrinsic))
+    if args.inject_time_offset:
+        data = shift_frames(data, args.inject_time_offset)
+    head = {"vision": "smart" if args.smart else "landmarks", "seed": args.seed, "speed_mps": args.speed,
+            "keyframe_every": opts.keyframe_every, "window_s": opts.window_s, "covariance": opts.covariance}
+    if args.extrinsic or args.time_offset:
+        on = replace(opts, estimate_extrinsic=args.extrinsic, estimate_time_offset=args.time_offset)
+        head.update(wrong_extrinsic_deg_mm=list(args.wrong_extrinsic), injected_time_offset_s=args.inject_time_offset,
+                    off=run(data, Smoother(opts)), on=run(data, Smoother(on)))
+        head["on"].update(calibration_errors(T_true, args.inject_time_offset, head["on"]))
+        print(json.dumps(head, indent=1))
+        return
+    sm = SmartSmoother(opts) if args.smart else Smoother(opts)
+    print(json.dumps({**head, **run(data, sm)}, indent=1))
 
 
 if __name__ == "__main__":

@@ -6,7 +6,9 @@ gives the accuracy the fixed-lag smoother can at best approach on the identical 
 association (issue 3, "Optimality": fixed-lag ATE <= 1.15 x batch ATE + 3 mm). The robust (Huber) noise is
 inside the factors, so the graph error here is the same robust cost the smoother minimised.
 
-Keys: X(i) pose, V(i) velocity, B(i) bias of keyframe i; L(j) landmark of track id j (as in the smoother).
+Keys: X(i) pose, V(i) velocity, B(i) bias of keyframe i; L(j) landmark of track id j (as in the smoother);
+with the smoother's calibration options also e0 (the extrinsic T_bc), d0 (the time offset t_d) and W(i) (the
+camera pose of keyframe i), estimator/smoother_calib.py: the batch estimates them with everything else.
 
 Re-identified landmarks: when the smoother's landmark map re-identifies a returning point, the new landmark L(j)
 gets a prior at the map point, a summary of the earlier landmark's observations, which are in the graph too.
@@ -42,7 +44,8 @@ class BatchResult:
     error_before / error_after: graph error (0.5 x the sum of squared whitened, robust residuals) at the start
     values and at the optimum; iterations: LM iterations; landmarks (after merging), keyframes: key counts;
     merged: re-identified landmarks merged into the landmark they re-identify; map_priors: landmark priors left
-    in the graph; graph: the graph optimised (the recorded one, merged); values: the optimum.
+    in the graph; graph: the graph optimised (the recorded one, merged); values: the optimum; T_bc (4, 4) and
+    t_d [s]: the batch's calibration estimates when the recording holds them (else None).
     """
 
     estimates: list[NavEstimate]
@@ -55,9 +58,13 @@ class BatchResult:
     map_priors: int
     graph: gtsam.NonlinearFactorGraph
     values: gtsam.Values
+    T_bc: np.ndarray | None = None
+    t_d: float | None = None
 
 
-_ACCESSORS = {"x": "atPose3", "v": "atVector", "b": "atConstantBias", "l": "atPoint3"}
+_ACCESSORS = {"x": "atPose3", "v": "atVector", "b": "atConstantBias", "l": "atPoint3", "e": "atPose3",
+              "w": "atPose3", "d": "atVector"}
+_E, _D = gtsam.symbol("e", 0), gtsam.symbol("d", 0)
 
 
 def _copy_key(dst: gtsam.Values, src: gtsam.Values, key: int) -> None:
@@ -194,8 +201,10 @@ def optimize_batch(recording, max_iterations: int = 100, initial: Literal["lates
         ests[-1] = NavEstimate(e.t, e.R_wb, e.p_w, e.v_w, e.b_a, e.b_g, cov)
     n_lm = sum(1 for k in values.keys() if gtsam.Symbol(k).chr() == ord("l"))
     n_priors = sum(1 for n in range(graph.size()) if isinstance(graph.at(n), gtsam.PriorFactorPoint3))
+    T_bc = values.atPose3(_E).matrix() if values.exists(_E) else None
+    t_d = float(values.atVector(_D)[0]) if values.exists(_D) else None
     return BatchResult(ests, float(error_before), float(graph.error(values)), int(opt.iterations()), n_lm,
-                       len(ests), n_merged, n_priors, graph, values)
+                       len(ests), n_merged, n_priors, graph, values, T_bc, t_d)
 
 
 def position_ate(estimates: list[NavEstimate], truth_t: np.ndarray, truth_p: np.ndarray) -> float:

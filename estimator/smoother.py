@@ -12,6 +12,10 @@ marginalised (the bounded-drift requirement of issue 3); and fixed-lag marginali
 the known smart-factor assertions (gtsam #1976, #1638). A track becomes a landmark once two of its observations inside the window see
 it with at least ``min_parallax_deg`` of rotation-compensated parallax (DLT triangulation, reprojection check).
 
+Calibration (off by default): ``estimate_extrinsic`` makes T_bc a variable (projection factors on X(i), E, L(j));
+``estimate_time_offset`` adds the camera time offset t_d with a camera pose W(i) per keyframe tied to X(i);
+estimator/smoother_calib.py says how, why, and what it costs. :meth:`Smoother.calibration` reads the estimates.
+
 Sample convention: an IMU sample stamped t_k holds the mean specific force and rate over (t_{k-1}, t_k]; the
 preintegration between keyframes takes the overlapping part of every sample's interval.
 """
@@ -22,19 +26,30 @@ import time
 from collections import deque
 
 import gtsam
+import gtsam_unstable
 import numpy as np
 
+from estimator.smoother_calib import D_KEY, E_KEY, W, CalibrationEstimate, camera_in_body, tie_factor
 from estimator.smoother_landmarks import Track, parallax_deg, reprojection_error, reprojection_ok, triangulate
 from estimator.smoother_map import LandmarkMap, point_information
 from estimator.smoother_options import PriorSigmas, SmootherError, SmootherOptions
 from estimator.types import FeatureFrame, ImuSample, NavEstimate
 
-__all__ = ["Smoother", "SmootherOptions", "PriorSigmas", "SmootherError"]
+__all__ = ["Smoother", "SmootherOptions", "PriorSigmas", "SmootherError", "CalibrationEstimate"]
 
 X = lambda i: gtsam.symbol("x", i)  # noqa: E731  pose key of keyframe i
 V = lambda i: gtsam.symbol("v", i)  # noqa: E731  velocity key
 B = lambda i: gtsam.symbol("b", i)  # noqa: E731  bias key
 L = lambda j: gtsam.symbol("l", j)  # noqa: E731  landmark key of track id j
+# with the calibration options: E_KEY (T_bc), D_KEY (t_d), W(i) (camera pose), estimator/smoother_calib.py
+_ACCESSOR = {"x": "atPose3", "e": "atPose3", "w": "atPose3", "b": "atConstantBias", "v": "atVector",
+             "d": "atVector", "l": "atPoint3"}
+
+
+def value_of(vals: gtsam.Values, k: int):
+    """The value of key k of the smoother's graph, by its symbol letter."""
+    return getattr(vals, _ACCESSOR[chr(gtsam.Symbol(k).chr())])(k)
+
 
 class Recording:
     """Everything the smoother was given (``options.record_graph``): the factors and initial values of every
@@ -52,10 +67,8 @@ class Recording:
         self.graph.push_back(g)
         self.same_point.update(same_point or {})
         for k in vals.keys():  # after a reset a track id may be triangulated again: it is the same point
-            if not self.initial.exists(k):
-                self.initial.insert(k, vals.atPose3(k) if gtsam.Symbol(k).chr() == ord("x") else
-                                    vals.atConstantBias(k) if gtsam.Symbol(k).chr() == ord("b") else
-                                    vals.atVector(k) if gtsam.Symbol(k).chr() == ord("v") else vals.atPoint3(k))
+            if not self.initial.exists(k):  # (and the calibration keys are the same after a reset)
+                self.initial.insert(k, value_of(vals, k))
         self.keyframe_t.update(pose_t)
 
 
@@ -68,8 +81,9 @@ class Smoother:
     landmarks_alive (landmarks in the smoother observed within the window), resets (guarded-update restarts),
     last_update_ms (wall time of the last keyframe update, covariance included), keyframes, imu_extrapolated
     (frames that ran ahead of the IMU, last sample held), covariance_failures, gated (observations the innovation
-    gate dropped), last_error (the GTSAM message of
-    the last reset).
+    gate dropped), last_error (the GTSAM message of the last reset); with ``estimate_extrinsic`` or
+    ``estimate_time_offset`` also calibration (:meth:`calibration` as plain lists: T_bc, T_bc_sigma, t_d_s,
+    t_d_sigma_s).
     """
 
     def __init__(self, options: SmootherOptions = SmootherOptions()):
@@ -81,6 +95,16 @@ class Smoother:
             raise SmootherError(f"keyframe_every must be >= 1 and window_s > 0, got {o.keyframe_every}, {o.window_s}")
         self.options = o
         self._body_P_cam = gtsam.Pose3(T_bc)
+        self._calib = o.estimate_extrinsic or o.estimate_time_offset
+        if o.estimate_extrinsic and not (o.extrinsic_prior_rotation > 0 and o.extrinsic_prior_translation > 0):
+            raise SmootherError("extrinsic_prior_rotation and extrinsic_prior_translation must be > 0, got "
+                                f"{o.extrinsic_prior_rotation}, {o.extrinsic_prior_translation}")
+        if o.estimate_time_offset and not o.time_offset_prior > 0:
+            raise SmootherError(f"time_offset_prior must be > 0, got {o.time_offset_prior}")
+        self._E_hat = self._body_P_cam  # current T_bc estimate (fixed unless estimate_extrinsic)
+        self._td_hat = 0.0  # current t_d estimate [s] (0 unless estimate_time_offset)
+        self._calib_sigma: tuple[np.ndarray | None, float | None] = (None, None)
+        self._kf_motion: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # keyframe -> (omega_b, v_b) of its tie
         self._K = gtsam.Cal3_S2(1.0, 1.0, 0.0, 0.0, 0.0)
         p = gtsam.PreintegrationCombinedParams.MakeSharedD(o.gravity)
         p.setAccelerometerCovariance(np.eye(3) * o.accel_noise_density ** 2)
@@ -111,6 +135,8 @@ class Smoother:
                        "keyframes": 0, "imu_extrapolated": 0, "covariance_failures": 0, "gated": 0,
                        "map_points": 0, "reidentified": 0, "reidentified_total": 0,
                        "last_error": ""}
+        if self._calib:
+            self.health["calibration"] = self.calibration().as_health()
 
     # ------------------------------------------------------------------------------------------------ input
     @property
@@ -157,7 +183,18 @@ class Smoother:
         vals.insert(X(i), pose)
         vals.insert(V(i), np.asarray(est.v_w, float))
         vals.insert(B(i), bias)
-        self._smoother.update(g, vals, {X(i): est.t, V(i): est.t, B(i): est.t})
+        stamps = {X(i): est.t, V(i): est.t, B(i): est.t}
+        if o.estimate_extrinsic:  # at the current estimate (the guess, or the last good one on a reset)
+            g.add(gtsam.PriorFactorPose3(E_KEY, self._E_hat, gtsam.noiseModel.Diagonal.Sigmas(
+                np.r_[[o.extrinsic_prior_rotation] * 3, [o.extrinsic_prior_translation] * 3])))
+            vals.insert(E_KEY, self._E_hat)
+            stamps[E_KEY] = est.t
+        if o.estimate_time_offset:
+            g.add(gtsam.PriorFactorVector(D_KEY, np.array([self._td_hat]),
+                                          gtsam.noiseModel.Isotropic.Sigma(1, o.time_offset_prior)))
+            vals.insert(D_KEY, np.array([self._td_hat]))
+            stamps[D_KEY] = est.t
+        self._smoother.update(g, vals, stamps)
         if self.recorded is not None:
             self.recorded.add(g, vals, {X(i): est.t})
         self._tracks = {}
@@ -167,6 +204,7 @@ class Smoother:
         self.map.bound.clear()
         self._kf_t = {i: float(est.t)}
         self._kf_pose = {i: pose}
+        self._kf_motion = {}
         self._i = i
         self._last = NavEstimate(float(est.t), pose.rotation().matrix(), pose.translation(),
                                  np.asarray(est.v_w, float).copy(), bias.accelerometer(), bias.gyroscope())
@@ -248,8 +286,11 @@ class Smoother:
         for k in [k for k, tk in self._kf_t.items() if tk < t_old]:
             del self._kf_t[k]
             self._kf_pose.pop(k, None)
+            self._kf_motion.pop(k, None)
         self._kf_t[i] = t
         self._kf_pose[i] = pose_pred
+        if self._calib:
+            self._calibration_factors(i, t, pred, g, vals, stamps)
         used = self._vision_factors(i, ids, xy, desc, g, vals, stamps)
         try:
             self._update(g, vals, stamps)
@@ -282,7 +323,7 @@ class Smoother:
 
         def cam(k):
             if k not in cams:
-                c = self._kf_pose[k].compose(self._body_P_cam)
+                c = self._kf_pose[k].compose(self._T_bc_of(k))
                 cams[k] = (c.rotation().matrix(), c.translation())
             return cams[k]
 
@@ -402,8 +443,60 @@ class Smoother:
             return
         self.map.keep(j if mid is None else mid, p_w, cov, meta["desc"], t)
 
-    def _proj(self, m: np.ndarray, k: int, j: int) -> gtsam.GenericProjectionFactorCal3_S2:
+    def _proj(self, m: np.ndarray, k: int, j: int) -> gtsam.NoiseModelFactor:
+        """Projection factor of observation m (2,) of landmark j from keyframe k: on (X(k), L(j)) with the fixed
+        T_bc; on (X(k), E, L(j)) with the extrinsic estimated; on (W(k), L(j)) with the time offset."""
+        if self.options.estimate_time_offset:
+            return gtsam.GenericProjectionFactorCal3_S2(m, self._pix_noise, W(k), L(j), self._K)
+        if self.options.estimate_extrinsic:
+            return gtsam_unstable.ProjectionFactorPPPCal3_S2(m, self._pix_noise, X(k), E_KEY, L(j), self._K)
         return gtsam.GenericProjectionFactorCal3_S2(m, self._pix_noise, X(k), L(j), self._K, self._body_P_cam)
+
+    # ------------------------------------------------------------------------------------- calibration
+    def calibration(self) -> CalibrationEstimate:
+        """The current T_bc and t_d estimates with their marginal sigmas (as of the last keyframe update; sigmas
+        None for what is held fixed or with ``covariance`` off). With both options off: the fixed T_bc, t_d 0."""
+        s_E, s_d = self._calib_sigma
+        return CalibrationEstimate(self._E_hat.matrix(), s_E, self._td_hat, s_d)
+
+    def _T_bc_of(self, k: int) -> gtsam.Pose3:
+        """The camera in the body of keyframe k at its current estimates (with the time offset on, the camera at
+        its true exposure: dT_k(t_d) T_bc, smoother_calib.camera_in_body)."""
+        if self.options.estimate_time_offset and k in self._kf_motion:
+            return camera_in_body(self._E_hat, *self._kf_motion[k], self._td_hat)
+        return self._E_hat
+
+    def _gyro_at(self, t: float) -> np.ndarray:
+        """The gyro sample whose interval holds t (the newest one if t is past it) [rad/s]."""
+        g = self._imu[-1].gyro_b
+        for s in reversed(self._imu):
+            if s.t < t:
+                break
+            g = s.gyro_b
+        return g
+
+    def _calibration_factors(self, i: int, t: float, pred: NavEstimate, g, vals, stamps) -> None:
+        """Re-stamp E and D at t (the lag never marginalises them); with the time offset, keyframe i's camera
+        pose W(i) and its tie to (X(i), t_d[, E]) from the bias-corrected gyro and the predicted body velocity."""
+        o = self.options
+        if o.estimate_extrinsic:
+            stamps[E_KEY] = t
+        if not o.estimate_time_offset:
+            return
+        stamps[D_KEY] = t
+        w, v_b = self._gyro_at(t) - pred.b_g, pred.R_wb.T @ pred.v_w
+        self._kf_motion[i] = (w, v_b)
+        vals.insert(W(i), self._kf_pose[i].compose(camera_in_body(self._E_hat, w, v_b, self._td_hat)))
+        g.add(tie_factor(W(i), X(i), D_KEY, E_KEY if o.estimate_extrinsic else None, self._body_P_cam, w, v_b))
+        stamps[W(i)] = t
+
+    def _read_calibration(self, est: gtsam.Values) -> None:
+        o = self.options
+        if o.estimate_extrinsic:
+            self._E_hat = est.atPose3(E_KEY)
+        if o.estimate_time_offset:
+            self._td_hat = float(est.atVector(D_KEY)[0])
+        self.health["calibration"] = self.calibration().as_health()
 
     def _read(self, i: int, t: float) -> NavEstimate:
         s = self._smoother
@@ -417,7 +510,10 @@ class Smoother:
             if est.exists(L(j)):
                 self._lm_p[j] = est.atPoint3(L(j))
         pose, v, b = est.atPose3(X(i)), est.atVector(V(i)), est.atConstantBias(B(i))
-        cov = self._covariance(i, pose) if self.options.covariance else None
+        self._calib_sigma = (None, None)
+        cov = self._covariance(i, pose) if self.options.covariance else None  # (sets the calibration sigmas)
+        if self._calib:
+            self._read_calibration(est)
         return NavEstimate(float(t), pose.rotation().matrix(), pose.translation(), np.asarray(v, float),
                            b.accelerometer(), b.gyroscope(), cov)
 
@@ -428,8 +524,16 @@ class Smoother:
     def _covariance(self, i: int, pose: gtsam.Pose3) -> np.ndarray | None:
         """Joint marginal (9, 9) of [rotation, position (body frame, as Pose3), velocity (rotated into the body
         frame, as GTSAM's NavState)] of keyframe i; None (and counted) if GTSAM cannot compute it."""
+        o = self.options
+        calib = [k for k, on in ((E_KEY, o.estimate_extrinsic), (D_KEY, o.estimate_time_offset)) if on]
         try:
-            J = self._smoother.getISAM2().jointMarginalCovariance([X(i), V(i)]).fullMatrix()
+            if not calib:
+                J = self._smoother.getISAM2().jointMarginalCovariance([X(i), V(i)]).fullMatrix()
+            else:  # one joint marginal with the calibration keys: about 5 ms less than two (measured)
+                M = self._smoother.getISAM2().jointMarginalCovariance([X(i), V(i)] + calib)
+                J = np.block([[M.at(X(i), X(i)), M.at(X(i), V(i))], [M.at(V(i), X(i)), M.at(V(i), V(i))]])
+                s = {k: np.sqrt(np.diag(M.at(k, k))) for k in calib}
+                self._calib_sigma = (s.get(E_KEY), float(s[D_KEY][0]) if D_KEY in s else None)
         except RuntimeError:
             self.health["covariance_failures"] += 1
             return None

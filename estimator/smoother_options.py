@@ -110,7 +110,28 @@ class SmootherOptions:
     max_imu_extrapolation_s: float = 0.05
     """A frame may be this far ahead of the newest IMU sample (the last sample is held) [s]."""
     T_bc: np.ndarray = field(default_factory=_default_T_bc)
-    """Camera pose in the body (4, 4): optical frame looking along b1, 5 cm ahead."""
+    """Camera pose in the body (4, 4): optical frame looking along b1, 5 cm ahead. With ``estimate_extrinsic``
+    the initial guess and the prior's mean."""
+    estimate_extrinsic: bool = False
+    """Estimate T_bc jointly (one Pose3 variable, never marginalised; estimator/smoother_calib.py), with a prior
+    of ``extrinsic_prior_rotation`` / ``extrinsic_prior_translation`` at ``T_bc``. Off: T_bc is held fixed.
+    Measured (landmark camera, default sensors): worth it when T_bc is off by more than the motion resolves. At
+    1.8 m/s (20 deg tilts) a 1 deg / 10 mm error comes to 0.05 deg / 13 mm (norm of the per-axis position RMSE
+    17 mm against 40 mm when the wrong T_bc is trusted; the translation stays off as it absorbs the IMU's
+    unmodelled 0.5 % scale and misalignment) and with the true T_bc it costs little (17.0 against 16.7 mm). At 0.9 m/s (tilts of
+    a few degrees, no yaw) T_bc is barely observed: from the truth it wanders 0.25 deg / 8 mm and the RMSE
+    doubles (15/13/11 against 8/7/11 mm, position NEES 4.9 against 2.7)."""
+    extrinsic_prior_rotation: float = 0.02
+    """Prior sigma of T_bc's rotation per axis [rad] (about 1.1 deg: a CAD-drawn phone mount)."""
+    extrinsic_prior_translation: float = 0.02
+    """Prior sigma of T_bc's translation per axis [m] (camera frame)."""
+    estimate_time_offset: bool = False
+    """Estimate the camera time offset t_d [s] (t_imu = t_camera + t_d: a frame stamped t was exposed at IMU time
+    t + t_d) with a prior N(0, ``time_offset_prior``^2). Off: t_d = 0. Measured (0.9 m/s, default sensors):
+    frames stamped 8 ms early come back as 8.9 +- 1.6 ms (RMSE 14 against 20 mm); with no offset it costs no
+    accuracy; the update costs about 4 ms more median and the covariance spikes (p99 98 against 40 ms)."""
+    time_offset_prior: float = 0.005
+    """Prior sigma of t_d [s]."""
     prior: PriorSigmas = PriorSigmas()
     """Sigmas of the initial prior (used by :meth:`Smoother.initialize` when none are given)."""
     reset_prior: PriorSigmas = PriorSigmas(rotation=5e-3, position=1e-2, velocity=5e-2, accel_bias=0.05,

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import gtsam
 
-from estimator.smoother import X, Smoother, SmootherOptions
+from estimator.smoother import X, Smoother, SmootherError, SmootherOptions
 from estimator.smoother_landmarks import Track, parallax_deg
 
 
@@ -25,6 +25,9 @@ class SmartSmoother(Smoother):
     take a Gaussian noise model; outliers are cut by the factor's dynamic outlier threshold)."""
 
     def __init__(self, options: SmootherOptions = SmootherOptions()):
+        if options.estimate_extrinsic or options.estimate_time_offset:
+            raise SmootherError("SmartSmoother cannot estimate the extrinsic or the time offset: smart factors "
+                                "take a fixed body_P_sensor (use Smoother)")
         super().__init__(options)
         sp = gtsam.SmartProjectionParams()
         sp.setDegeneracyMode(gtsam.DegeneracyMode.ZERO_ON_DEGENERACY)
@@ -48,7 +51,7 @@ class SmartSmoother(Smoother):
             f.add(gtsam.Point2(m[0], m[1]), X(k))
         return f
 
-    def _vision_factors(self, i, ids, xy, g, vals, stamps) -> int:
+    def _vision_factors(self, i, ids, xy, desc, g, vals, stamps) -> int:  # desc: no landmark map here
         tracks, used = {}, 0
         self._pending, self._remove = [], []
         for j, m in zip(ids.tolist(), xy):

@@ -102,3 +102,26 @@ def test_a_camera_that_dies_makes_the_vehicle_hold_and_land():
     assert PHASES[L["phase"][-1]] == "done" and L["thrust"][-1] == 0.0  # landed, motors off
     assert L["p_w"][-1, 2] == pytest.approx(GROUND_Z, abs=0.02)
     assert np.abs(L["v_w"][L["t"] > t_fail, 2]).max() < 1.0  # a slow descent, not a fall
+
+
+def test_static_initialisation_takes_tilt_from_gravity_and_yaw_from_the_pad():
+    """On the pad the estimator's own roll and pitch come from the accelerometer, the yaw is the pad's; the
+    accelerometer bias starts at zero (at rest it reads as a tilt), the gyro bias is the mean rate."""
+    from control import so3
+    from estimator.types import ImuSample, NavEstimate
+    from phonepilot.estimators import SmootherStateSource
+    from sim.camera import CameraModel
+    R_true = so3.from_euler_zyx(0.03, -0.02, 0.7)
+    f_b = R_true.T @ np.array([0.0, 0.0, -9.81])
+    b_g = np.array([0.004, -0.003, 0.002])
+    pad = NavEstimate(0.0, so3.from_euler_zyx(0.0, 0.0, 0.7), np.array([0.5, -0.2, -0.1]), np.zeros(3))
+    src = SmootherStateSource(pad, CameraModel(), start_time=1.0)
+    for k in range(201):
+        src.on_imu(ImuSample(k / 200, f_b, b_g))
+    init = src._initial
+    roll, pitch, yaw = so3.euler_zyx(init.R_wb)
+    assert (roll, pitch, yaw) == pytest.approx((0.03, -0.02, 0.7), abs=1e-9)
+    np.testing.assert_allclose(init.b_g, b_g, atol=1e-12)
+    np.testing.assert_allclose(init.b_a, 0.0)
+    np.testing.assert_allclose(init.p_w, pad.p_w)
+    assert src.smoother.initialized

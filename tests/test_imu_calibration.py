@@ -161,7 +161,7 @@ def test_state_source_corrects_every_sample_before_use():
                                   start_time=1.0, imu_calibration=cal)
         init, fed_smoother, fed_front = [], [], []
         orig_init, orig_sm, orig_front = src.smoother.initialize, src.smoother.add_imu, src.front.add_imu
-        src.smoother.initialize = lambda e, _o=orig_init: (init.append(e), _o(e))[1]
+        src.smoother.initialize = lambda e, sig=None, _o=orig_init: (init.append(e), _o(e, sig))[1]
         src.smoother.add_imu = lambda s, _o=orig_sm: (fed_smoother.append(s), _o(s))[1]
         src.front.add_imu = lambda s, _o=orig_front: (fed_front.append(s), _o(s))[1]
         y_a, y_g = c.M_a @ f + b_a, c.M_g @ np.zeros(3) + b_g
@@ -173,9 +173,12 @@ def test_state_source_corrects_every_sample_before_use():
         for s in fed_smoother + fed_front:
             np.testing.assert_allclose(s.accel_b, want_a, atol=1e-12)
             np.testing.assert_allclose(s.gyro_b, want_g, atol=1e-12)
-    np.testing.assert_allclose(seen["calibrated"].b_a, np.linalg.solve(c.M_a, b_a), atol=1e-9)
+    # gravity alignment on the corrected specific force f + inv(M) b (at rest a bias reads as a tilt)
+    from phonepilot.estimators import static_attitude
+    want_a = c.apply(y_a, y_g)[0]
+    np.testing.assert_allclose(seen["calibrated"].R_wb, static_attitude(want_a, 0.0), atol=1e-9)
     np.testing.assert_allclose(seen["calibrated"].b_g, np.linalg.solve(c.M_g, b_g), atol=1e-12)
-    assert np.abs(seen["raw"].b_a - np.linalg.solve(c.M_a, b_a)).max() > 1e-3  # the scale error leaks in
+    assert np.abs(seen["raw"].R_wb - static_attitude(want_a, 0.0)).max() > 1e-3  # the scale error leaks in
 
 
 # ------------------------------------------------------------------------------------------- the commands
