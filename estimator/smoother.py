@@ -31,7 +31,10 @@ import numpy as np
 
 from estimator.smoother_calib import D_KEY, E_KEY, W, CalibrationEstimate, camera_in_body, tie_factor
 from estimator.smoother_landmarks import Track, parallax_deg, reprojection_error, reprojection_ok, triangulate
+from estimator.frontend import CameraIntrinsics
+from estimator.map_search import PatchSearchOptions
 from estimator.smoother_map import LandmarkMap, point_information
+from estimator.smoother_search import SEARCH_ID_BASE, MapSearcher, is_search_id
 from estimator.smoother_options import PriorSigmas, SmootherError, SmootherOptions
 from estimator.types import FeatureFrame, ImuSample, NavEstimate
 
@@ -86,7 +89,9 @@ class Smoother:
     t_d_sigma_s).
     """
 
-    def __init__(self, options: SmootherOptions = SmootherOptions()):
+    def __init__(self, options: SmootherOptions = SmootherOptions(), camera: CameraIntrinsics | None = None):
+        """camera: the intrinsics of the images given to :meth:`add_frame` (``image=``), for the active search of
+        map points (``options.map_search``); None: no search."""
         o = options
         T_bc = np.asarray(o.T_bc, float)
         if T_bc.shape != (4, 4) or not np.all(np.isfinite(T_bc)):
@@ -124,6 +129,10 @@ class Smoother:
         self._lm_meta: dict[int, dict] = {}  # landmark -> descriptor, map id, information, keyframes seen
         self._reid_now: dict[int, int] = {}
         self.map = LandmarkMap(o.reid_radius, o.reid_max_hamming, o.reid_ratio, o.map_max_points)
+        self._searcher = MapSearcher(camera, PatchSearchOptions(), o.map_search_max) \
+            if camera is not None and o.map_search else None
+        self._frame_uv: np.ndarray | None = None  # the keyframe's pixels and image, for map references
+        self._frame_image: np.ndarray | None = None
         self._kf_t: dict[int, float] = {}  # keyframe index -> time, inside the window
         self._kf_pose: dict[int, gtsam.Pose3] = {}  # current estimates of the window's body poses
         self._i = -1  # newest keyframe index
@@ -134,7 +143,7 @@ class Smoother:
         self.health = {"tracks_used": 0, "landmarks_alive": 0, "resets": 0, "last_update_ms": 0.0,
                        "keyframes": 0, "imu_extrapolated": 0, "covariance_failures": 0, "gated": 0,
                        "map_points": 0, "reidentified": 0, "reidentified_total": 0,
-                       "last_error": ""}
+                       "map_searched": 0, "map_found": 0, "last_error": ""}
         if self._calib:
             self.health["calibration"] = self.calibration().as_health()
 
@@ -217,11 +226,19 @@ class Smoother:
         return ip
 
     # ------------------------------------------------------------------------------------------- frames
-    def add_frame(self, frame: FeatureFrame) -> NavEstimate | None:
+    def add_frame(self, frame: FeatureFrame, image: np.ndarray | None = None) -> NavEstimate | None:
         """Take one camera frame (t after the previous frame and the initial state; finite xy); return the
-        estimate at frame.t, or None before :meth:`initialize`."""
+        estimate at frame.t, or None before :meth:`initialize`. image: the frame's grey image (H, W) uint8, for
+        the active map search (with ``camera`` given at construction); its tracks' pixels are frame.uv."""
         ids = np.asarray(frame.track_ids)
         xy = np.asarray(frame.xy, float)
+        if image is not None and self._searcher is not None:
+            c = self._searcher.cam
+            if not isinstance(image, np.ndarray) or image.shape != (c.height, c.width) or image.dtype != np.uint8:
+                raise SmootherError(f"frame at t = {frame.t}: image must be uint8 ({c.height}, {c.width}), got "
+                                    f"{getattr(image, 'dtype', type(image))} {getattr(image, 'shape', '')}")
+        if len(ids) and ids.max() >= SEARCH_ID_BASE:
+            raise SmootherError(f"frame at t = {frame.t}: track ids must be below {SEARCH_ID_BASE} (the map search's)")
         if not math.isfinite(frame.t):
             raise SmootherError(f"frame t = {frame.t} is not finite")
         if xy.shape != (len(ids), 2) or not np.all(np.isfinite(xy)):
@@ -240,7 +257,12 @@ class Smoother:
         if (self._n_frames - 1) % self.options.keyframe_every:
             return self._predict(pim, frame.t)
         desc = frame.descriptors if self.options.landmark_map else None
-        return self._keyframe(frame.t, ids, xy, pim, desc)
+        self._frame_uv = np.asarray(frame.uv, float) if image is not None else None
+        self._frame_image = image if self._searcher is not None else None
+        try:
+            return self._keyframe(frame.t, ids, xy, pim, desc)
+        finally:
+            self._frame_uv = self._frame_image = None
 
     def _preintegrate(self, t0: float, t1: float) -> gtsam.PreintegratedCombinedMeasurements:
         """Preintegrate the IMU over (t0, t1] from the last estimate's bias (the last sample is held past the
@@ -291,6 +313,8 @@ class Smoother:
         self._kf_pose[i] = pose_pred
         if self._calib:
             self._calibration_factors(i, t, pred, g, vals, stamps)
+        if self._frame_image is not None:
+            ids, xy, desc = self._search_map(i, ids, xy, desc)
         used = self._vision_factors(i, ids, xy, desc, g, vals, stamps)
         try:
             self._update(g, vals, stamps)
@@ -328,7 +352,16 @@ class Smoother:
             return cams[k]
 
         gate = o.gate_sigmas * o.pixel_sigma
+        # a re-identified map point may sit as far from its prediction as the drift it corrects (the search
+        # radius): its appearance, not the gate, vouches for it
+        gate_map = max(gate, o.reid_radius)
         reid = self._reidentify(ids, xy, desc, cam(i))
+        for row, j in enumerate(ids.tolist()):  # map points found by the search
+            if is_search_id(j) and j not in self._tracks:
+                if j in self._lm_t:  # its landmark is still in the window: a continued track
+                    self._tracks[j] = Track(in_graph=True)
+                else:
+                    reid[row] = j - SEARCH_ID_BASE
         self._reid_now = {}  # track id -> map id, re-identified in this keyframe
         self.health["reidentified"] = len(reid)
         self.health["reidentified_total"] += len(reid)
@@ -339,7 +372,8 @@ class Smoother:
                 tr.descriptor = desc[row]
             if tr.rejected:
                 continue
-            if tr.in_graph and j in self._lm_p and reprojection_error(self._lm_p[j], *cam(i), m) > gate:
+            gate_j = gate_map if is_search_id(j) else gate
+            if tr.in_graph and j in self._lm_p and reprojection_error(self._lm_p[j], *cam(i), m) > gate_j:
                 tr.rejected = True
                 self.health["gated"] += 1
                 continue
@@ -361,7 +395,7 @@ class Smoother:
                 g.add(gtsam.PriorFactorPoint3(L(j), mp.p_w, gtsam.noiseModel.Gaussian.Covariance(
                     o.map_prior_inflation * mp.cov_w)))
                 for k, q in tr.obs:
-                    if reprojection_error(mp.p_w, *cam(k), q) <= gate:
+                    if reprojection_error(mp.p_w, *cam(k), q) <= gate_map:
                         g.add(self._proj(q, k, j))
                         self._observed(j, k, cam)
                 stamps[L(j)] = self._lm_t[j] = self._kf_t[i]
@@ -383,7 +417,8 @@ class Smoother:
                 continue
             vals.insert(L(j), p_w)
             self._lm_p[j] = p_w
-            self._lm_meta[j] = {"desc": tr.descriptor, "mid": None, "info": np.zeros((3, 3)), "n": 0}
+            self._lm_meta[j] = {"desc": tr.descriptor, "mid": None, "info": np.zeros((3, 3)), "n": 0,
+                                "ref": self._reference(row, p_w, cam(i))}
             for k, q in tr.obs:
                 g.add(self._proj(q, k, j))
                 self._observed(j, k, cam)
@@ -404,13 +439,35 @@ class Smoother:
         """Rows of the frame whose (new) track is re-identified with a free map point -> map id."""
         if desc is None or not len(self.map):
             return {}
-        rows = [r for r, j in enumerate(ids.tolist())
-                if not ((tr := self._tracks.get(j)) is not None and (tr.in_graph or tr.rejected))]
+        rows = [r for r, j in enumerate(ids.tolist()) if not is_search_id(j)
+                and not ((tr := self._tracks.get(j)) is not None and (tr.in_graph or tr.rejected))]
         if not rows:
             return {}
         o = self.options
         found = self.map.match(cam_i[0], cam_i[1], xy[rows], desc[rows], o.min_depth, o.max_depth)
         return {rows[r]: mid for r, mid in found}
+
+    def _search_map(self, i: int, ids: np.ndarray, xy: np.ndarray, desc: np.ndarray | None):
+        """The frame's rows plus the map points the active search found in keyframe i's image (from the
+        predicted pose)."""
+        o = self.options
+        c = self._kf_pose[i].compose(self._T_bc_of(i))
+        s_ids, s_uv, s_xy = self._searcher.observe(self._frame_image, self.map, c.rotation().matrix(),
+                                                   c.translation(), o.min_depth, o.max_depth)
+        self.health["map_searched"], self.health["map_found"] = self._searcher.searched, self._searcher.found
+        if not len(s_ids):
+            return ids, xy, desc
+        self._frame_uv = np.concatenate([self._frame_uv, s_uv])
+        if desc is not None:
+            desc = np.concatenate([desc, np.zeros((len(s_ids), desc.shape[1]), desc.dtype)])
+        return np.concatenate([ids, s_ids]), np.concatenate([xy, s_xy]), desc
+
+    def _reference(self, row: int, p_w: np.ndarray, cam_i) -> object | None:
+        """The map search's reference patch of a new landmark (p_w (3,)) observed in row ``row`` of this
+        keyframe, or None without an image."""
+        if self._frame_image is None or self._frame_uv is None:
+            return None
+        return self._searcher.reference(self._frame_image, self._frame_uv[row], p_w, *cam_i)
 
     def _retire(self, j: int, t: float) -> None:
         """Landmark j leaves the window: keep it in the map (or refresh its map point) if well observed."""
@@ -432,7 +489,7 @@ class Smoother:
                 self.map.release(mid)
                 return
         else:
-            if meta["n"] < o.map_min_keyframes or meta["desc"] is None:
+            if meta["n"] < o.map_min_keyframes or (meta["desc"] is None and meta.get("ref") is None):
                 return
             cov = np.linalg.inv(meta["info"] + 1e-9 * np.eye(3))
             e = self._last
@@ -441,7 +498,7 @@ class Smoother:
             cov = cov + o.map_min_sigma ** 2 * np.eye(3)
         if mid is None and np.sqrt(np.max(np.linalg.eigvalsh(cov))) > o.map_max_sigma:
             return
-        self.map.keep(j if mid is None else mid, p_w, cov, meta["desc"], t)
+        self.map.keep(j if mid is None else mid, p_w, cov, meta["desc"], t, meta.get("ref"))
 
     def _proj(self, m: np.ndarray, k: int, j: int) -> gtsam.NoiseModelFactor:
         """Projection factor of observation m (2,) of landmark j from keyframe k: on (X(k), L(j)) with the fixed

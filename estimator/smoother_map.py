@@ -8,8 +8,9 @@ position and the drift is bounded by the map's accuracy (the role of the paper's
 
 Re-identification: a new track (no landmark yet) whose observation lies within ``radius`` of a map point's
 projection from the predicted camera pose, with a descriptor Hamming distance at most ``max_hamming`` and
-clearly better than the next candidate (``ratio``), takes that map point. Each map point serves one track at a
-time. Pure numpy: no GTSAM here.
+clearly better than the next candidate (``ratio``), takes that map point. Map points with a reference patch
+are also searched for actively in keyframe images (estimator/smoother_search.py). Each map point serves one
+track at a time. Pure numpy: no GTSAM here.
 """
 from __future__ import annotations
 
@@ -28,14 +29,16 @@ def hamming(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 @dataclass
 class MapPoint:
-    """One kept landmark: p_w (3,) [m], cov_w (3, 3) [m^2] in the world, descriptor (32,) uint8, t_last [s]
-    (when it last left the window), returns (how often it was re-identified)."""
+    """One kept landmark: p_w (3,) [m], cov_w (3, 3) [m^2] in the world, descriptor (32,) uint8 or None, t_last
+    [s] (when it last left the window), returns (how often it was re-identified), reference (a
+    map_search.PatchReference for the active search, or None)."""
 
     p_w: np.ndarray
     cov_w: np.ndarray
-    descriptor: np.ndarray
+    descriptor: np.ndarray | None
     t_last: float
     returns: int = 0
+    reference: object | None = None
 
 
 class LandmarkMap:
@@ -49,13 +52,18 @@ class LandmarkMap:
     def __len__(self) -> int:
         return len(self.points)
 
-    def keep(self, mid: int, p_w: np.ndarray, cov_w: np.ndarray, descriptor: np.ndarray, t: float) -> None:
-        """Add (or refresh, for a re-identified point) map point mid; frees its binding. When full, the point
-        left longest ago makes room."""
+    def keep(self, mid: int, p_w: np.ndarray, cov_w: np.ndarray, descriptor: np.ndarray | None, t: float,
+             reference=None) -> None:
+        """Add (or refresh, for a re-identified point) map point mid; frees its binding. A refreshed point keeps
+        its first descriptor and reference. When full, the point left longest ago makes room."""
         old = self.points.get(mid)
-        self.points[mid] = MapPoint(np.asarray(p_w, float).copy(), np.asarray(cov_w, float).copy(),
-                                    old.descriptor if old is not None else np.asarray(descriptor, np.uint8).copy(),
-                                    float(t), old.returns if old is not None else 0)
+        if old is None:
+            desc = None if descriptor is None else np.asarray(descriptor, np.uint8).copy()
+            self.points[mid] = MapPoint(np.asarray(p_w, float).copy(), np.asarray(cov_w, float).copy(), desc,
+                                        float(t), 0, reference)
+        else:
+            self.points[mid] = MapPoint(np.asarray(p_w, float).copy(), np.asarray(cov_w, float).copy(),
+                                        old.descriptor, float(t), old.returns, old.reference)
         self.bound.pop(mid, None)
         if len(self.points) > self.max_points:
             free = [k for k in self.points if k not in self.bound]
@@ -68,7 +76,7 @@ class LandmarkMap:
               min_depth: float, max_depth: float) -> list[tuple[int, int]]:
         """Re-identify observations xy (N, 2) (normalised, undistorted) with descriptors desc (N, 32) seen from
         the camera (R_wc, p_wc). Returns [(row, map id)], each map id at most once, free map points only."""
-        ids = [k for k in self.points if k not in self.bound]
+        ids = [k for k, mp in self.points.items() if k not in self.bound and mp.descriptor is not None]
         if not ids or len(xy) == 0:
             return []
         P = np.array([self.points[k].p_w for k in ids])

@@ -105,6 +105,15 @@ class SmootherOptions:
     map_refresh: bool = False
     """When a re-identified landmark leaves the window again, move its map point to the new estimate (else the
     map point keeps the position it was first made with, which bounds the drift best)."""
+    map_search: bool = True
+    """With images and a camera (``Smoother(camera=...)``, ``add_frame(frame, image)``): keep well-observed
+    landmarks that leave the window in the map with a reference patch, and search for them in every keyframe
+    image at their predicted projection (estimator/map_search.py), independently of ``landmark_map``'s
+    descriptors. Rendered views of one point differ too much for ORB (median 80 of 256 bits) but the warped
+    patch finds them to ~0.2 px."""
+    map_search_max: int = 40
+    """Most map points searched per keyframe (those held by a search track first, then nearest the image
+    centre) [-]."""
     map_max_points: int = 5000
     """Most map points; the one that left longest ago makes room."""
     max_imu_extrapolation_s: float = 0.05

@@ -71,7 +71,7 @@ class SmootherStateSource:
         self._R_acc = np.eye(3)
         self._t_prev_imu = initial.t
         self._R_at_prev_frame = None
-        self.smoother = Smoother(options)
+        self.smoother = Smoother(options, camera=intrinsics if images else None)
         self.front = PreintegrationFront()
         self._initial = initial
         self.start_time = start_time
@@ -162,7 +162,7 @@ class SmootherStateSource:
             ff = FeatureFrame(frame.t_capture, np.asarray(frame.track_ids), uv, self._to_normalised(uv),
                               descriptors=getattr(frame, "descriptors", None))
         t0 = time.perf_counter()
-        est = self.smoother.add_frame(ff)
+        est = self.smoother.add_frame(ff, image=gray)
         self.timing["backend_frame_ms"].append(1e3 * (time.perf_counter() - t0))
         kf = self.smoother.health.get("keyframes", 0)
         if est is not None and kf != self._keyframes:  # a new keyframe estimate: re-anchor the front
