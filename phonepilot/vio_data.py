@@ -87,3 +87,42 @@ def render_sequence(room: str, poses, model: CameraModel = CameraModel(), seed: 
         return [cam.render(R_wc, p_wc)[0] for R_wc, p_wc in poses]
     finally:
         pb.disconnect(cid)
+
+
+def fly_rendered(duration: float, seed: int = 0, speed: float = 0.9) -> dict:
+    """Fly the figure-8 on the truth with the rendered camera; return the 200 Hz log, the frames as
+    (t_capture [s], gray (H, W) uint8) and the take-off time [s]."""
+    from phonepilot.export_dataset import FrameRecorder
+    from phonepilot.seeds import sensor_rng
+    from sim.camera_sources import RenderedSource
+
+    model, rec = CameraModel(), FrameRecorder()
+    mission = build_mission(FlightConfig(experiment="figure8", speed=speed))
+    flight = LockstepFlight(mission, seed, room_builder=lambda c, s: build_room(c, "grasp_lab", s),
+                            camera_factory=lambda c, room, s: RenderedSource(
+                                "grasp_lab", s, model, int(sensor_rng(s, "camera").integers(2 ** 31))),
+                            on_frame=rec)
+    try:
+        log = flight.run(duration=duration).log
+    finally:
+        flight.close()
+    return {"log": log, "images": rec.images, "takeoff": mission.phase_window("takeoff")[0]}
+
+
+def replay_images(data: dict, options, latency: float = 0.02) -> tuple[list[NavEstimate], dict]:
+    """Feed a :func:`fly_rendered` recording through the phone's VIO (front end, smoother, front) as the flight
+    does: every IMU sample, each frame once the IMU reached its capture time + latency [s]. Returns (keyframe
+    estimates, the smoother's health)."""
+    from types import SimpleNamespace
+
+    from phonepilot.estimators import SmootherStateSource
+
+    log, images = data["log"], data["images"]
+    src = SmootherStateSource(truth(log, 0.0), CameraModel(), options, start_time=data["takeoff"], images=True)
+    fi = 0
+    for k, t in enumerate(log["t"]):
+        src.on_imu(ImuSample(float(t), log["imu_accel_b"][k], log["imu_gyro_b"][k]))
+        while fi < len(images) and images[fi][0] + latency <= t + 1e-9:
+            src.on_frame(SimpleNamespace(t_capture=images[fi][0], gray=images[fi][1], frame_index=fi))
+            fi += 1
+    return src.vio_estimates, dict(src.smoother.health)

@@ -110,3 +110,27 @@ def test_reference_needs_the_whole_patch_inside_the_image():
     assert ref.E_w[:, 0] == pytest.approx([0.0, 2.5 / 228.5, 0.0], rel=0.1, abs=2e-4)
     with pytest.raises(ValueError):
         PatchSearchOptions(patch_px=10)
+
+
+@pytest.mark.slow
+def test_map_search_in_a_rendered_flight_finds_returning_points_and_cuts_the_error():
+    """45 s of the rendered 0.9 m/s figure-8 through the phone's VIO with and without the map search: the search
+    finds map points on every lap and the keyframe position error over the figure-8 shrinks (measured: 24 against
+    28 mm norm; both runs take one guarded reset in the take-off, at 5.2 s, which the smoother rides out)."""
+    from dataclasses import replace
+
+    from estimator.smoother import SmootherOptions
+    from phonepilot.vio_data import fly_rendered, replay_images, truth
+
+    data = fly_rendered(45.0)
+    err = {}
+    for on in (True, False):
+        kfs, health = replay_images(data, replace(SmootherOptions(), map_search=on))
+        assert health["resets"] <= 1
+        if on:
+            assert health["map_found"] > 0.3 * health["map_searched"] > 300
+        else:
+            assert health["map_searched"] == 0
+        e = np.array([k.p_w - truth(data["log"], k.t).p_w for k in kfs if k.t > 12.0])
+        err[on] = float(np.sqrt(np.mean(np.sum(e ** 2, axis=1))))
+    assert err[True] < 0.95 * err[False], err
