@@ -36,8 +36,9 @@ class SmootherStateSource:
 
     Starts from the pad's known position and yaw (as a user places the vehicle): until ``start_time`` (the
     take-off) the vehicle sits on the pad with its motors off; the mean IMU readings there give roll and pitch
-    (gravity alignment) and the gyro bias, the accelerometer bias starts at zero (at rest it cannot be told from a
-    tilt; the prior's tilt sigma ``tilt_sigma`` covers it), and the smoother starts then with zero velocity
+    (gravity alignment) and the gyro bias; of the accelerometer bias only its component along gravity is known
+    (the magnitude's excess over g), across gravity it starts at zero (at rest it cannot be told from a tilt;
+    the prior's tilt sigma ``tilt_sigma`` covers it), and the smoother starts then with zero velocity
     (``initial.R_wb`` is used only for its yaw, and as a whole only if under 0.5 s of rest was seen). Takes the
     landmark camera's
     observations (pixels, converted to normalised coordinates with the camera model) or rendered images,
@@ -104,7 +105,10 @@ class SmootherStateSource:
                 acc = np.mean([a for a, _ in self._static[20:]], axis=0)  # skip the first 0.1 s
                 b_g = np.mean([g for _, g in self._static[20:]], axis=0)
                 R_wb = static_attitude(acc, so3.euler_zyx(i.R_wb)[2])
-                b_a = np.zeros(3)  # at rest a bias is a tilt: the flight's attitude changes tell them apart
+                # along gravity the bias is the magnitude's excess over g; across it a bias reads as a tilt
+                # (the flight's attitude changes tell them apart), so it starts at zero there
+                f_hat = acc / np.linalg.norm(acc)
+                b_a = f_hat * (np.linalg.norm(acc) - GRAVITY)
                 p = self.smoother.options.prior
                 sigmas = replace(p, rotation=max(p.rotation, self.tilt_sigma))
             self._initial = NavEstimate(s.t, R_wb, i.p_w, i.v_w, b_a, b_g)

@@ -105,14 +105,16 @@ def test_a_camera_that_dies_makes_the_vehicle_hold_and_land():
 
 
 def test_static_initialisation_takes_tilt_from_gravity_and_yaw_from_the_pad():
-    """On the pad the estimator's own roll and pitch come from the accelerometer, the yaw is the pad's; the
-    accelerometer bias starts at zero (at rest it reads as a tilt), the gyro bias is the mean rate."""
+    """On the pad the estimator's own roll and pitch come from the accelerometer, the yaw is the pad's; of the
+    accelerometer bias only the part along gravity is known at rest (the rest reads as a tilt); the gyro bias is
+    the mean rate."""
     from control import so3
     from estimator.types import ImuSample, NavEstimate
     from phonepilot.estimators import SmootherStateSource
     from sim.camera import CameraModel
     R_true = so3.from_euler_zyx(0.03, -0.02, 0.7)
-    f_b = R_true.T @ np.array([0.0, 0.0, -9.81])
+    b_a = np.array([0.03, -0.02, 0.06])
+    f_b = R_true.T @ np.array([0.0, 0.0, -9.81]) + b_a
     b_g = np.array([0.004, -0.003, 0.002])
     pad = NavEstimate(0.0, so3.from_euler_zyx(0.0, 0.0, 0.7), np.array([0.5, -0.2, -0.1]), np.zeros(3))
     src = SmootherStateSource(pad, CameraModel(), start_time=1.0)
@@ -120,8 +122,14 @@ def test_static_initialisation_takes_tilt_from_gravity_and_yaw_from_the_pad():
         src.on_imu(ImuSample(k / 200, f_b, b_g))
     init = src._initial
     roll, pitch, yaw = so3.euler_zyx(init.R_wb)
-    assert (roll, pitch, yaw) == pytest.approx((0.03, -0.02, 0.7), abs=1e-9)
+    assert yaw == pytest.approx(0.7, abs=1e-12)
+    # the bias across gravity tilts the estimate by about |b_perp| / g; along gravity it is measured
+    up = f_b / np.linalg.norm(f_b)
+    b_perp = b_a - up * (up @ b_a)
+    assert (roll, pitch) == pytest.approx((0.03, -0.02), abs=1.5 * np.linalg.norm(b_perp) / 9.81)
+    assert abs(roll - 0.03) + abs(pitch + 0.02) > 1e-3  # ... and does tilt it
+    np.testing.assert_allclose(init.b_a, up * (up @ b_a), atol=2e-4)
+    np.testing.assert_allclose(init.R_wb.T @ np.array([0.0, 0.0, -9.81]) + init.b_a, f_b, atol=1e-9)
     np.testing.assert_allclose(init.b_g, b_g, atol=1e-12)
-    np.testing.assert_allclose(init.b_a, 0.0)
     np.testing.assert_allclose(init.p_w, pad.p_w)
     assert src.smoother.initialized
