@@ -114,19 +114,19 @@ def test_reference_needs_the_whole_patch_inside_the_image():
 
 @pytest.mark.slow
 def test_map_search_in_a_rendered_flight_finds_returning_points_and_cuts_the_error():
-    """45 s of the rendered 0.9 m/s figure-8 through the phone's VIO with and without the map search: the search
-    finds map points on every lap and the keyframe position error over the figure-8 shrinks (measured: 24 against
-    28 mm norm; both runs take one guarded reset in the take-off, at 5.2 s, which the smoother rides out)."""
+    """The rendered 0.9 m/s figure-8 (flown on the truth) through the phone's VIO with and without the map search:
+    the search finds map points and the keyframe position error over the figure-8 shrinks (measured: 18.1 against
+    20.2 mm norm; on the VIO-flown figure-8 of the campaign 14.9 against 19.2, at 0.5 m/s 55 against 76)."""
     from dataclasses import replace
 
     from estimator.smoother import SmootherOptions
     from phonepilot.vio_data import fly_rendered, replay_images, truth
 
-    data = fly_rendered(45.0)
+    data = fly_rendered(64.0)
     err = {}
     for on in (True, False):
         kfs, health = replay_images(data, replace(SmootherOptions(), map_search=on))
-        assert health["resets"] <= 1
+        assert health["resets"] == 0
         if on:
             assert health["map_found"] > 0.3 * health["map_searched"] > 300
         else:
