@@ -141,6 +141,10 @@ class FrontendOptions:
     score ~0.5-1."""
     distinct_max_tests: int = 100
     """Most uniqueness tests per frame (each ~0.04 ms); so the first frame may hold fewer than the budget and fill up over the next [100]."""
+    distinct_max_failures: int = 40
+    """... and testing stops for the frame once this many candidates have failed [40]. Measured with
+    bench_frontend: on the CES backdrop, where most candidates fail, the uniqueness tests took about 4 of its
+    9.7 ms a frame; textured walls, where most pass, are unaffected."""
     border_px: float = 4.0
     """Tracks and corners closer than this to the image edge are dropped [px] [4]."""
     klt_window: int = 15
@@ -190,7 +194,8 @@ class FrontendOptions:
                     max_per_cell=self.max_per_cell, klt_levels=self.klt_levels + 1,
                     klt_levels_with_prior=self.klt_levels_with_prior + 1,
                     klt_levels_backward=self.klt_levels_backward + 1,
-                    klt_iterations=self.klt_iterations, ransac_iterations_2pt=self.ransac_iterations_2pt)
+                    klt_iterations=self.klt_iterations, ransac_iterations_2pt=self.ransac_iterations_2pt,
+                    distinct_max_failures=self.distinct_max_failures)
         bad = [k for k, v in ints.items() if int(v) != v or v < 1]
         if bad:
             raise FrontendError(f"options {bad} must be positive integers")
@@ -503,7 +508,7 @@ class Frontend:
         pad = cv2.copyMakeBorder(image, m, m, m, m, cv2.BORDER_REFLECT_101).astype(np.float32)
         yy, xx = np.mgrid[-rad:rad + 1, -rad:rad + 1]
         far = (np.abs(yy) > 3) | (np.abs(xx) > 3)
-        keep = []
+        keep, failed = [], 0
         for k, (x, y) in enumerate(np.rint(cand[:o.distinct_max_tests]).astype(int)):
             cx, cy = x + m, y + m
             patch = pad[cy - half:cy + half + 1, cx - half:cx + half + 1]
@@ -513,5 +518,9 @@ class Frontend:
             if energy > 0 and ssd[far].min() >= o.min_distinctiveness * energy:
                 keep.append(k)
                 if len(keep) >= room:
+                    break
+            else:
+                failed += 1
+                if failed >= o.distinct_max_failures:
                     break
         return cand[keep]
