@@ -23,10 +23,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from control import so3  # noqa: E402
 from estimator.smoother import Smoother, SmootherOptions  # noqa: E402
-from estimator.types import FeatureFrame  # noqa: E402
 from evaluation.flight_metrics import nees as position_nees, position_covariance_world  # noqa: E402
 from estimator.smoother_smart import SmartSmoother  # noqa: E402
-from phonepilot.vio_data import fly, truth  # noqa: E402
+from phonepilot.vio_data import fly, perturbed_T_bc, shift_frames, truth  # noqa: E402
 
 
 
@@ -34,19 +33,6 @@ def position_rmse(out) -> np.ndarray:
     """Per-axis RMSE (3,) [m] of (estimate, truth) pairs."""
     e = np.array([est.p_w - tru.p_w for est, tru in out])
     return np.sqrt(np.mean(e ** 2, axis=0))
-
-def perturbed_T_bc(T_bc: np.ndarray, deg: float, mm: float) -> np.ndarray:
-    """T_bc (4, 4) rotated by deg about (1, 1, 1)/sqrt(3) (body frame) and moved by mm along (1, -1, 1)/sqrt(3)."""
-    T = np.array(T_bc, float)
-    T[:3, :3] = so3.exp(np.radians(deg) * np.ones(3) / np.sqrt(3)) @ T[:3, :3]
-    T[:3, 3] += 1e-3 * mm * np.array([1.0, -1.0, 1.0]) / np.sqrt(3)
-    return T
-
-
-def shift_frames(data: dict, t_d: float) -> dict:
-    """The recording with every frame stamp moved to t - t_d (a camera clock t_d behind the IMU's)."""
-    return dict(data, frames=[FeatureFrame(f.t - t_d, f.track_ids, f.uv, f.xy, descriptors=f.descriptors)
-                              for f in data["frames"]])
 
 
 def run(data: dict, sm: Smoother) -> dict:

@@ -62,6 +62,21 @@ def replay(data: dict, smoother, t_start: float, t_end: float = float("inf"), la
     return out, keyframes
 
 
+def perturbed_T_bc(T_bc: np.ndarray, deg: float, mm: float) -> np.ndarray:
+    """T_bc (4, 4) rotated by deg about (1, 1, 1)/sqrt(3) (body frame) and moved by mm along (1, -1, 1)/sqrt(3)."""
+    T = np.array(T_bc, float)
+    T[:3, :3] = so3.exp(np.radians(deg) * np.ones(3) / np.sqrt(3)) @ T[:3, :3]
+    T[:3, 3] += 1e-3 * mm * np.array([1.0, -1.0, 1.0]) / np.sqrt(3)
+    return T
+
+
+def shift_frames(data: dict, t_d: float) -> dict:
+    """A :func:`fly` recording with every frame stamp moved to t - t_d (a camera clock t_d behind the IMU's:
+    t_imu = t_camera + t_d)."""
+    return dict(data, frames=[FeatureFrame(f.t - t_d, f.track_ids, f.uv, f.xy, descriptors=f.descriptors)
+                              for f in data["frames"]])
+
+
 def truth(log: dict, t: float) -> NavEstimate:
     """The true state at t (linear interpolation of the 200 Hz log; rotation of the nearest sample)."""
     k = int(np.argmin(np.abs(log["t"] - t)))

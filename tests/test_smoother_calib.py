@@ -21,24 +21,14 @@ from estimator.batch import optimize_batch
 from estimator.smoother import Smoother, SmootherError, SmootherOptions
 from estimator.smoother_calib import D_KEY, E_KEY, W, camera_in_body, tie_error
 from estimator.smoother_smart import SmartSmoother
-from estimator.types import FeatureFrame
-from phonepilot.vio_data import fly, replay
+from phonepilot.vio_data import fly, perturbed_T_bc, replay, shift_frames
 
 T_TRUE = SmootherOptions().T_bc
 
 
 def wrong_T_bc(deg: float = 1.0, mm: float = 10.0) -> np.ndarray:
-    """The true T_bc rotated by deg about (1, 1, 1)/sqrt(3) in the body and moved by mm along (1, -1, 1)/sqrt(3)."""
-    T = T_TRUE.copy()
-    T[:3, :3] = so3.exp(np.radians(deg) * np.ones(3) / np.sqrt(3)) @ T[:3, :3]
-    T[:3, 3] += 1e-3 * mm * np.array([1.0, -1.0, 1.0]) / np.sqrt(3)
-    return T
-
-
-def shifted(data: dict, t_d: float) -> dict:
-    """Frames stamped by a camera clock t_d behind the IMU (t_imu = t_camera + t_d)."""
-    return dict(data, frames=[FeatureFrame(f.t - t_d, f.track_ids, f.uv, f.xy, descriptors=f.descriptors)
-                              for f in data["frames"]])
+    """The true T_bc rotated by deg and moved by mm (vio_data.perturbed_T_bc)."""
+    return perturbed_T_bc(T_TRUE, deg, mm)
 
 
 def rotation_error_deg(T: np.ndarray) -> float:
@@ -130,7 +120,7 @@ def test_injected_time_offset_and_the_batch_on_the_recording(ideal16):
     """Both options on, T_bc 1 deg / 10 mm off, frames stamped 8 ms early: t_d within 3 ms of 8 ms after 8 s
     of figure-8 (measured 7.3 +- 2.3 ms), W keys leave with their keyframes, and the batch reference optimises
     the recording with the calibration keys in it."""
-    data = shifted(ideal16, 0.008)
+    data = shift_frames(ideal16, 0.008)
     sm, out = run(data, replace(BOTH, T_bc=wrong_T_bc(), record_graph=True), 8.0)
     c = sm.calibration()
     print("t_d [ms]", 1e3 * c.t_d, "+-", 1e3 * c.t_d_sigma, "rotation error [deg]", rotation_error_deg(c.T_bc))
@@ -160,7 +150,7 @@ def test_reset_keeps_the_calibration_estimate(ideal16, monkeypatch):
         real(self, g, vals, stamps)
 
     monkeypatch.setattr(Smoother, "_update", flaky)
-    sm, out = run(shifted(ideal16, 0.008), replace(BOTH, T_bc=wrong_T_bc()), 8.0)
+    sm, out = run(shift_frames(ideal16, 0.008), replace(BOTH, T_bc=wrong_T_bc()), 8.0)
     assert sm.health["resets"] == 1
     c = sm.calibration()
     assert rotation_error_deg(c.T_bc) < 0.5 and abs(c.t_d - 0.008) < 0.004
@@ -225,7 +215,7 @@ def test_injected_time_offset_default_sensors(noisy):
     """Default sensors, 0.9 m/s (the benchmark flight), frames stamped 8 ms early: the time offset comes back
     as 8.9 +- 1.6 ms (bound: within 2 ms) and the RMSE drops from 20 to 14 mm; with no offset injected the
     option costs nothing (14.6 mm against 15.0 mm)."""
-    data = shifted(noisy, 0.008)
+    data = shift_frames(noisy, 0.008)
     _, out_off = run(data, SmootherOptions(), 2.9)
     on, out_on = run(data, replace(SmootherOptions(), estimate_time_offset=True), 2.9)
     c = on.calibration()
