@@ -234,11 +234,15 @@ def timing_metrics(timing: dict[str, Sequence[float]]) -> dict[str, Any]:
     """The ``"timing"`` block from the estimator's per-call wall times: {"frontend_ms", "backend_keyframe_ms",
     "front_us"} each {"median", "p99"} (None when a series is empty, e.g. no front end with the landmark
     camera), "backend_ms_per_frame_mean" (mean of "backend_frame_ms", every camera frame's smoother call),
-    and the sample counts "n": {series: count}."""
+    the sample counts "n": {series: count} and "total_s": {series: sum [s]} of the series in ms or us
+(their share of the flight's duration is the component's CPU share)."""
     out: dict[str, Any] = {k: percentile_stats(timing.get(k, ())) for k in
                            ("frontend_ms", "backend_keyframe_ms", "front_us")}
     per_frame = np.asarray(list(timing.get("backend_frame_ms", ())), dtype=float)
     per_frame = per_frame[np.isfinite(per_frame)]
     out["backend_ms_per_frame_mean"] = float(np.mean(per_frame)) if per_frame.size else None
     out["n"] = {k: len(v) for k, v in timing.items()}
+    unit = {"ms": 1e-3, "us": 1e-6}
+    out["total_s"] = {k: float(np.nansum(np.asarray(list(v), float))) * unit[k.rsplit("_", 1)[-1]]
+                      for k, v in timing.items() if k.rsplit("_", 1)[-1] in unit}
     return out

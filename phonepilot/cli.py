@@ -38,6 +38,8 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--rerun", type=Path, metavar="FILE.rrd", help="also write a rerun recording")
     f.add_argument("--export-dataset", type=Path, metavar="DIR",
                    help="also write the flight as an EuRoC ASL folder (images, IMU, ground truth, calibration)")
+    f.add_argument("--no-batch", action="store_true",
+                   help="skip the smoother's batch reference (no whole-graph recording; metrics batch_ate_m null)")
     f.add_argument("--quiet", action="store_true", help="no progress or summary")
 
     e = sub.add_parser("estimate", help="run the VIO offline on an EuRoC ASL folder; write TUM trajectories "
@@ -55,6 +57,21 @@ def build_parser() -> argparse.ArgumentParser:
                    help="an imu_calibration.json file to correct the IMU's scale/misalignment with, or none; "
                         "default: the dataset's mav0/imu0/imu_calibration.json if present, else none")
     e.add_argument("--quiet", action="store_true", help="no progress or summary")
+
+    c = sub.add_parser("compare", help="fly the paper's experiments with each estimation pipeline on the same "
+                                       "seeds and write one comparison report (resumable)")
+    c.add_argument("--suite", default="paper", help="paper (default: step, figure-8 at 0.5/0.9/1.8/2.3 m/s, "
+                                                    "ces) or quick (one figure-8)")
+    c.add_argument("--seeds", default="0,1,2", help="seeds, e.g. 0,1,2 (default) or 0-9")
+    c.add_argument("--pipelines", default="ekf,smoother",
+                   help="estimators to compare, comma separated (default ekf,smoother)")
+    c.add_argument("--camera", choices=CAMERAS, default="landmarks",
+                   help="landmarks (default: fast) or render (the rendered camera)")
+    c.add_argument("--workers", type=int, help="flights at a time (default: the machine's cores)")
+    c.add_argument("--batch", action="store_true", help="also compute each smoother flight's batch reference")
+    c.add_argument("--out", type=Path, help="comparison folder (default runs/compare-<suite>); an existing "
+                                            "one is resumed: finished flights are not flown again")
+    c.add_argument("--quiet", action="store_true", help="no progress or summary")
 
     r = sub.add_parser("report", help="rebuild report.html from a run folder")
     r.add_argument("run_dir", type=Path)
@@ -92,13 +109,23 @@ def main(argv: list[str] | None = None) -> int:
             from phonepilot.fly import fly
             config = config_from_args(args)
             out = args.out if args.out is not None else _default_out(config)
-            metrics = fly(config, out, args.rerun, quiet=args.quiet, export_dir=args.export_dataset)
+            metrics = fly(config, out, args.rerun, quiet=args.quiet, export_dir=args.export_dataset,
+                          batch=not args.no_batch)
             return 0 if metrics["completed"] else 3
         if args.command == "estimate":
             from phonepilot.estimate import EstimateOptions, estimate
             options = EstimateOptions(start_time=args.start_time, latency_s=args.latency, seed=args.seed,
                                       imu_calibration=args.imu_calibration)
             estimate(args.dataset, args.out, options, quiet=args.quiet)
+            return 0
+        if args.command == "compare":
+            from phonepilot.compare import parse_seeds, run_compare
+            pipelines = [p.strip() for p in args.pipelines.split(",") if p.strip()]
+            if args.workers is not None and args.workers < 1:
+                raise ConfigError(f"--workers must be >= 1, got {args.workers}")
+            out = args.out if args.out is not None else Path("runs") / f"compare-{args.suite}"
+            run_compare(args.suite, parse_seeds(args.seeds), out, pipelines, args.camera, args.workers,
+                        args.batch, args.quiet)
             return 0
         if args.command == "report":
             from evaluation.report import write_report

@@ -330,8 +330,9 @@ def print_progress(t: float, T: float) -> None:
 
 
 def fly(config: FlightConfig, out: Path, rerun_path: Path | None = None, quiet: bool = False,
-        export_dir: Path | None = None) -> dict:
-    """Fly, write the run folder, and optionally a rerun recording and an EuRoC export of the flight."""
+        export_dir: Path | None = None, batch: bool = True) -> dict:
+    """Fly, write the run folder, and optionally a rerun recording and an EuRoC export of the flight. batch:
+    record the smoother's whole graph and compute the batch reference (metrics ``batch_ate_m``)."""
     check_can_create(out)
     if rerun_path is not None:
         check_rerun_path(rerun_path, out)
@@ -343,7 +344,8 @@ def fly(config: FlightConfig, out: Path, rerun_path: Path | None = None, quiet: 
         from phonepilot.export_dataset import FrameRecorder
         recorder = FrameRecorder()
     t0 = time.perf_counter()
-    mission, result, images, room, model = run_flight(config, None if quiet else print_progress, recorder)
+    mission, result, images, room, model = run_flight(config, None if quiet else print_progress, recorder,
+                                                       record_graph=batch)
     if not quiet and sys.stderr.isatty():
         sys.stderr.write("\n")
     metrics = write_run_folder(out, config, mission, result, images, room, model, rerun_path)
