@@ -97,7 +97,7 @@ def test_failure_while_writing_leaves_no_run_folder(tmp_path, monkeypatch):
     assert list(tmp_path.iterdir()) == []
 
 
-def _tiny_flight(config, progress=None, recorder=None):
+def _tiny_flight(config, progress=None, recorder=None, record_graph=True):
     from phonepilot.experiments import build_mission
     from phonepilot.runner import LockstepFlight
     from sim.world import build_room
