@@ -31,76 +31,98 @@ def static_attitude(accel_b: np.ndarray, yaw: float) -> np.ndarray:
     return so3.from_euler_zyx(roll, pitch, yaw)
 
 
-class SmootherStateSource:
-    """The GTSAM fixed-lag smoother at the keyframes, carried to every IMU sample by the preintegration front.
+class VioStateSource:
+    """A VIO pipeline as the controller's state source: the phone IMU at 200 Hz and the camera's frames (after
+    their latency) in, the state for every control step out. Subclasses pair a 30 Hz backend with a 200 Hz
+    filter (:class:`SmootherStateSource`: smoother + preintegration front; :class:`EkfStateSource`: the paper's
+    EKF VIO + UKF); this class holds what they share, so both see the same inputs in the same way.
 
     Starts from the pad's known position and yaw (as a user places the vehicle): until ``start_time`` (the
     take-off) the vehicle sits on the pad with its motors off; the mean IMU readings there give roll and pitch
     (gravity alignment) and the gyro bias; of the accelerometer bias only its component along gravity is known
     (the magnitude's excess over g), across gravity it starts at zero (at rest it cannot be told from a tilt;
-    the prior's tilt sigma ``tilt_sigma`` covers it), and the smoother starts then with zero velocity
+    the prior's tilt sigma ``tilt_sigma`` covers it), and the backend starts then with zero velocity
     (``initial.R_wb`` is used only for its yaw, and as a whole only if under 0.5 s of rest was seen). Takes the
-    landmark camera's
-    observations (pixels, converted to normalised coordinates with the camera model) or rendered images,
-    which go through the OpenCV front end with the gyro's rotation between frames as its prior."""
+    landmark camera's observations (pixels, converted to normalised coordinates with the camera model) or
+    rendered images, which go through the OpenCV front end with the gyro's rotation between frames as its
+    prior."""
 
     tilt_sigma = 0.05 / GRAVITY
     """Initial roll/pitch sigma [rad]: the phone IMU's accelerometer turn-on bias (0.05 m/s^2) over g."""
 
-    def __init__(self, initial: NavEstimate, camera_model, options: SmootherOptions = SmootherOptions(),
-                 start_time: float = 0.0, images: bool = False, frontend_options: FrontendOptions | None = None,
+    def __init__(self, initial: NavEstimate, camera_model, T_bc: np.ndarray, start_time: float = 0.0,
+                 images: bool = False, frontend_options: FrontendOptions | None = None,
                  failsafe: FailsafeOptions = FailsafeOptions(), imu_calibration: ImuCalibration | None = None):
         """camera_model: the simulator's CameraModel, or (a dataset's camera) an estimator CameraIntrinsics,
-        whose rotation in the body is then options.T_bc's. images: frames are rendered images (through the
+        whose rotation in the body is then T_bc's (4, 4). images: frames are rendered images (through the
         front end, with a gyro prior) rather than the landmark camera's tracks. frontend_options: the front
         end's (default FrontendOptions()). failsafe: thresholds of the divergence checks (``diverged``).
         imu_calibration: the IMU's measured scale/misalignment; every sample is corrected to inv(M) y on
-        arrival (:meth:`on_imu`), before the static initialisation, the smoother, the front and the front
-        end's gyro prior see it (the biases estimated are then inv(M) b). None: readings used as they are."""
+        arrival (:meth:`on_imu`), before the static initialisation, the estimators and the front end's gyro
+        prior see it (the biases estimated are then inv(M) b). None: readings used as they are."""
         self.imu_calibration = imu_calibration
         self.model = camera_model
         self.images = images
         if isinstance(camera_model, CameraIntrinsics):
-            intrinsics, R_bc = camera_model, np.asarray(options.T_bc, float)[:3, :3]
+            intrinsics, R_bc = camera_model, np.asarray(T_bc, float)[:3, :3]
             self._to_normalised = camera_model.undistort
         else:
             intrinsics, R_bc = intrinsics_of(camera_model), camera_model.R_bc
             self._to_normalised = camera_model.pixels_to_normalised
+        self.intrinsics = intrinsics
         self.frontend = Frontend(intrinsics, frontend_options or FrontendOptions()) if images else None
         self._R_bc = np.asarray(R_bc, float)
         self._gyro_R = deque(maxlen=64)  # (t, R_b0b): the gyro-integrated attitude, for the front end's prior
         self._R_acc = np.eye(3)
         self._t_prev_imu = initial.t
         self._R_at_prev_frame = None
-        self.smoother = Smoother(options, camera=intrinsics if images else None)
-        self.front = PreintegrationFront()
         self._initial = initial
         self.start_time = start_time
         self._static: list = []
-        self._keyframes = 0
         self.latest: NavEstimate | None = None
         self.failsafe_options = failsafe
-        self.monitor: DivergenceMonitor | None = None  # from the smoother's start
-        self.vio_estimates: list[NavEstimate] = []  # the smoother's keyframe states (with covariance)
+        self.monitor: DivergenceMonitor | None = None  # from the backend's start
+        self.vio_estimates: list[NavEstimate] = []  # the backend's estimates (with covariance)
         self.timing: dict[str, list[float]] = {"frontend_ms": [], "backend_keyframe_ms": [],
                                                "backend_frame_ms": [], "front_us": []}
 
-    def records(self) -> dict:
-        """What the run keeps of the estimator: keyframe estimates, per-call timings (wall clock), health, and
-        the smoother's whole graph (``Recording``, None unless options.record_graph)."""
-        return {"vio": list(self.vio_estimates), "timing": {k: list(v) for k, v in self.timing.items()},
-                "health": dict(self.smoother.health), "recording": self.smoother.recorded}
+    # ------------------------------------------------------------------ what a pipeline provides
+    @property
+    def started(self) -> bool:
+        """Whether the backend runs (after the take-off's static initialisation)."""
+        raise NotImplementedError
 
+    def _start(self, initial: NavEstimate, tilt_sigma: float | None, s: ImuSample) -> NavEstimate:
+        """Start backend and 200 Hz filter at ``initial`` (stamped s.t, the first IMU sample s after the
+        take-off; tilt_sigma [rad]: the roll/pitch prior's, None: the backend's default); return the first
+        200 Hz state."""
+        raise NotImplementedError
+
+    def _propagate(self, s: ImuSample) -> NavEstimate:
+        """Feed one IMU sample to backend and 200 Hz filter; return the 200 Hz state (appends front_us)."""
+        raise NotImplementedError
+
+    def _update(self, ff: FeatureFrame, gray: np.ndarray | None) -> None:
+        """One frame's tracks into the backend, its estimate (if any) into the 200 Hz filter."""
+        raise NotImplementedError
+
+    def _last_frame_t(self) -> float:
+        raise NotImplementedError
+
+    def records(self) -> dict:
+        """What the run keeps of the estimator: backend estimates, per-call timings (wall clock), health."""
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------ shared
     def on_imu(self, s: ImuSample) -> StateEstimate:
         if self.imu_calibration is not None:  # the one place the calibration is applied
             s = ImuSample(s.t, *self.imu_calibration.apply(s.accel_b, s.gyro_b))
-        if not self.smoother.initialized:
+        if not self.started:
+            i = self._initial
             if s.t < self.start_time:  # on the pad, motors off: static, the IMU reads its biases
                 self._static.append((np.asarray(s.accel_b, float), np.asarray(s.gyro_b, float)))
-                i = self._initial
                 return StateEstimate(s.t, i.p_w, i.v_w, i.R_wb, None)
-            i = self._initial
-            R_wb, b_a, b_g, sigmas = i.R_wb, i.b_a, i.b_g, None
+            R_wb, b_a, b_g, tilt = i.R_wb, i.b_a, i.b_g, None
             if len(self._static) >= 100:  # at least 0.5 s at rest: the estimator's own tilt and gyro bias
                 acc = np.mean([a for a, _ in self._static[20:]], axis=0)  # skip the first 0.1 s
                 b_g = np.mean([g for _, g in self._static[20:]], axis=0)
@@ -109,27 +131,17 @@ class SmootherStateSource:
                 # (the flight's attitude changes tell them apart), so it starts at zero there
                 f_hat = acc / np.linalg.norm(acc)
                 b_a = f_hat * (np.linalg.norm(acc) - GRAVITY)
-                p = self.smoother.options.prior
-                sigmas = replace(p, rotation=max(p.rotation, self.tilt_sigma))
+                tilt = self.tilt_sigma
             self._initial = NavEstimate(s.t, R_wb, i.p_w, i.v_w, b_a, b_g)
-            self.smoother.initialize(self._initial, sigmas)
             self.monitor = DivergenceMonitor(s.t, self.failsafe_options)
             self._t_prev_imu = s.t
-            self.front.add_imu(s)
-            est = self.front.set_anchor(self._initial)
+            est = self._start(self._initial, tilt, s)
             return StateEstimate(est.t, est.p_w, est.v_w, est.R_wb, None)
-        self.smoother.add_imu(s)
         if self.images:  # the front end's rotation prior between frames
             self._R_acc = self._R_acc @ so3.exp(np.asarray(s.gyro_b) * (s.t - self._t_prev_imu))
             self._t_prev_imu = s.t
             self._gyro_R.append((s.t, self._R_acc))
-        if not self.front.anchored:
-            self.front.add_imu(s)
-            est = self.front.set_anchor(self._initial)
-        else:
-            t0 = time.perf_counter()
-            est = self.front.add_imu(s)
-            self.timing["front_us"].append(1e6 * (time.perf_counter() - t0))
+        est = self._propagate(s)
         self.latest = est
         self.monitor.check(s.t, est.p_w, est.v_w)
         return StateEstimate(est.t, est.p_w, est.v_w, est.R_wb, None)
@@ -147,12 +159,12 @@ class SmootherStateSource:
         return best
 
     def on_frame(self, frame) -> None:
-        if not self.smoother.initialized or frame.t_capture <= self.smoother.t_frame:
+        if not self.started or frame.t_capture <= self._last_frame_t():
             return  # the frame of the initial state itself
         gray = getattr(frame, "gray", None)
         if gray is not None:  # a rendered image: the front end tracks it
             if self.frontend is None:
-                raise ValueError("SmootherStateSource got an image frame; construct it with images=True")
+                raise ValueError(f"{type(self).__name__} got an image frame; construct it with images=True")
             R_now = self._gyro_attitude_at(frame.t_capture)
             prior = None
             if self._R_at_prev_frame is not None:
@@ -165,6 +177,56 @@ class SmootherStateSource:
             uv = np.asarray(frame.uv, float)
             ff = FeatureFrame(frame.t_capture, np.asarray(frame.track_ids), uv, self._to_normalised(uv),
                               descriptors=getattr(frame, "descriptors", None))
+        self._update(ff, gray)
+
+
+class SmootherStateSource(VioStateSource):
+    """The GTSAM fixed-lag smoother at the keyframes, carried to every IMU sample by the preintegration front
+    (see :class:`VioStateSource` for the start on the pad and the frames)."""
+
+    def __init__(self, initial: NavEstimate, camera_model, options: SmootherOptions = SmootherOptions(),
+                 start_time: float = 0.0, images: bool = False, frontend_options: FrontendOptions | None = None,
+                 failsafe: FailsafeOptions = FailsafeOptions(), imu_calibration: ImuCalibration | None = None):
+        """options: the smoother's (its T_bc is the camera's rotation when camera_model is a
+        CameraIntrinsics); the rest as :class:`VioStateSource`."""
+        super().__init__(initial, camera_model, options.T_bc, start_time, images, frontend_options, failsafe,
+                         imu_calibration)
+        self.smoother = Smoother(options, camera=self.intrinsics if images else None)
+        self.front = PreintegrationFront()
+        self._keyframes = 0
+
+    @property
+    def started(self) -> bool:
+        return self.smoother.initialized
+
+    def _last_frame_t(self) -> float:
+        return self.smoother.t_frame
+
+    def records(self) -> dict:
+        """Also the smoother's whole graph (``Recording``, None unless options.record_graph)."""
+        return {"vio": list(self.vio_estimates), "timing": {k: list(v) for k, v in self.timing.items()},
+                "health": dict(self.smoother.health), "recording": self.smoother.recorded}
+
+    def _start(self, initial: NavEstimate, tilt_sigma: float | None, s: ImuSample) -> NavEstimate:
+        sigmas = None
+        if tilt_sigma is not None:
+            p = self.smoother.options.prior
+            sigmas = replace(p, rotation=max(p.rotation, tilt_sigma))
+        self.smoother.initialize(initial, sigmas)
+        self.front.add_imu(s)
+        return self.front.set_anchor(initial)
+
+    def _propagate(self, s: ImuSample) -> NavEstimate:
+        self.smoother.add_imu(s)
+        if not self.front.anchored:
+            self.front.add_imu(s)
+            return self.front.set_anchor(self._initial)
+        t0 = time.perf_counter()
+        est = self.front.add_imu(s)
+        self.timing["front_us"].append(1e6 * (time.perf_counter() - t0))
+        return est
+
+    def _update(self, ff: FeatureFrame, gray: np.ndarray | None) -> None:
         t0 = time.perf_counter()
         est = self.smoother.add_frame(ff, image=gray)
         self.timing["backend_frame_ms"].append(1e3 * (time.perf_counter() - t0))
