@@ -88,7 +88,7 @@ def log(R: np.ndarray) -> np.ndarray:
     c = max(-1.0, min(1.0, 0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0)))
     theta = math.acos(c)
     if theta < 1e-8:
-        return vee(R - R.T)
+        return 0.5 * vee(R - R.T)  # sin(theta) ~ theta: the skew part is 2 theta [axis]x
     if math.pi - theta < 1e-6:
         # Near pi the skew part vanishes: take the axis from the symmetric part.
         B = 0.5 * (R + np.eye(3))

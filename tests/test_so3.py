@@ -85,3 +85,10 @@ def test_frames_pybullet_ned_quaternion_agrees_with_matrix():
         q_w = frames.quat_xyzw_p_to_wxyz_w(q)
         assert np.allclose(so3.quat_to_rot(q_w), frames.rot_p_to_w(R_p), atol=1e-12)
         assert np.allclose(frames.quat_wxyz_w_to_xyzw_p(q_w), q)
+
+
+def test_log_of_tiny_rotations_is_the_rotation_vector():
+    # below ~1e-8 rad acos cannot resolve the angle and the small-angle branch answers: it must not double it
+    for phi in ([3e-9, 0.0, 0.0], [1e-10, -2e-10, 5e-11], [0.0, 0.0, 0.0], [2e-7, 1e-7, -3e-7]):
+        phi = np.array(phi)
+        assert np.allclose(so3.log(so3.exp(phi)), phi, rtol=1e-6, atol=1e-16)
