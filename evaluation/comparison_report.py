@@ -18,7 +18,8 @@ from evaluation.comparison import AXES, above_paper, compare, rpe_translation_rm
 
 PIPELINE_NAMES = {"ekf": "EKF VIO + UKF", "smoother": "smoother + front", "truth": "true state"}
 PIPELINE_COLOURS = {"ekf": "tab:orange", "smoother": "tab:green", "truth": "tab:blue"}
-COMPONENTS = (("frontend_ms", "front end"), ("backend_frame_ms", "backend (30 Hz)"), ("front_us", "200 Hz"))
+COMPONENTS = (("frontend_ms", "front end"), ("backend_frame_ms", "backend (30 Hz)"), ("front_us", "200 Hz"),
+              ("front_update_us", "200 Hz pose updates"))
 
 
 def _track_mask(f: dict[str, np.ndarray]) -> np.ndarray | None:

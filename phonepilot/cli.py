@@ -25,7 +25,8 @@ def build_parser() -> argparse.ArgumentParser:
     f = sub.add_parser("fly", help="fly one experiment in simulation and write a run folder")
     f.add_argument("--experiment", choices=EXPERIMENTS, help="step, figure8 (default) or ces")
     f.add_argument("--speed", type=_speed, help="peak speed of the trajectory [m/s], in (0, 3]; default 0.9")
-    f.add_argument("--estimator", choices=ESTIMATORS, help="state source for the controller (default truth)")
+    f.add_argument("--estimator", choices=ESTIMATORS,
+                   help="state source for the controller: smoother (default), ekf (the paper's EKF VIO + UKF) or truth")
     f.add_argument("--camera", choices=CAMERAS, help="render (default) or landmarks (fast)")
     f.add_argument("--seed", type=int, help="run seed (default 0)")
     f.add_argument("--imu-calibration", metavar="{sim,none,PATH}",
@@ -67,7 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="estimators to compare, comma separated (default ekf,smoother)")
     c.add_argument("--camera", choices=CAMERAS, default="landmarks",
                    help="landmarks (default: fast) or render (the rendered camera)")
-    c.add_argument("--workers", type=int, help="flights at a time (default: the machine's cores)")
+    c.add_argument("--workers", type=int, help="flights at a time (default: the machine's cores; half of them with --camera render)")
     c.add_argument("--batch", action="store_true", help="also compute each smoother flight's batch reference")
     c.add_argument("--out", type=Path, help="comparison folder (default runs/compare-<suite>); an existing "
                                             "one is resumed: finished flights are not flown again")

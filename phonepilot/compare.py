@@ -71,7 +71,9 @@ def run_compare(suite: str, seeds: Sequence[int], out: Path, pipelines: Sequence
     """Fly what is not flown yet under ``out``, then write out/comparison.json and out/report.html."""
     from evaluation.comparison_report import write_comparison
     jobs = suite_jobs(suite, seeds, pipelines, camera)
-    workers = workers or max(1, min(len(jobs), os.cpu_count() or 1))
+    if workers is None:  # a rendered flight keeps two render processes busy beside its own
+        cores = os.cpu_count() or 1
+        workers = max(1, min(len(jobs), cores if camera == "landmarks" else cores // 2))
     out = Path(out)
     meta = {"suite": suite, "seeds": list(seeds), "camera": camera, "pipelines": list(pipelines),
             "workers": workers, "batch": batch}

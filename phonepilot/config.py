@@ -7,7 +7,7 @@ from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 EXPERIMENTS = ("step", "figure8", "ces")
-ESTIMATORS = ("truth", "smoother")
+ESTIMATORS = ("truth", "smoother", "ekf")
 CAMERAS = ("render", "landmarks")
 IMU_CALIBRATIONS = ("sim", "none")  # or a file's path
 ROOM_OF = {"step": "grasp_lab", "figure8": "grasp_lab", "ces": "ces_stage"}
@@ -30,8 +30,9 @@ class FlightConfig:
     """Peak speed of the tracked trajectory [m/s], in (0, 3]; the paper flew 0.5, 0.9, 1.8, 2.3. figure8 and
     ces use it; step (raw setpoint jumps) does not."""
     estimator: str = "smoother"
-    """Where the controller's state comes from: truth (the simulator's state) or smoother (the GTSAM VIO
-    smoother at keyframes plus the 200 Hz preintegration front)."""
+    """Where the controller's state comes from: truth (the simulator's state), smoother (the GTSAM VIO
+    smoother at keyframes plus the 200 Hz preintegration front) or ekf (the paper's pipeline: EKF VIO at 30 Hz
+    plus the 200 Hz UKF with delay compensation)."""
     camera: str = "render"
     """render (pybullet images, distorted) or landmarks (projected landmark map, fast)."""
     seed: int = 0

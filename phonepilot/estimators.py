@@ -240,3 +240,70 @@ class SmootherStateSource(VioStateSource):
             # parallax to become a landmark yet, and the vehicle is not blind for that
             self.monitor.on_keyframe(est.t, len(ff), h["resets"], est.cov)
             self.front.set_anchor(est)
+
+
+class EkfStateSource(VioStateSource):
+    """The paper's pipeline (Sec. IV): the EKF VIO at every camera frame, its pose fused at 200 Hz by the UKF,
+    which replays the IMU samples buffered since the pose's capture (the VIO latency). Same inputs, start on
+    the pad and front end as :class:`SmootherStateSource`."""
+
+    def __init__(self, initial: NavEstimate, camera_model, options=None, ukf_options=None,
+                 start_time: float = 0.0, images: bool = False, frontend_options: FrontendOptions | None = None,
+                 failsafe: FailsafeOptions = FailsafeOptions(), imu_calibration: ImuCalibration | None = None,
+                 T_bc: np.ndarray | None = None):
+        """options: EkfOptions (default EkfOptions()); ukf_options: UkfOptions (default UkfOptions());
+        T_bc (4, 4): the camera in the body (default the camera model's, else SmootherOptions().T_bc)."""
+        from estimator.ekf import EkfOptions, EkfVio
+        from estimator.ukf import Ukf, UkfOptions
+        if T_bc is None:
+            T_bc = getattr(camera_model, "T_bc", None)
+            T_bc = np.asarray(SmootherOptions().T_bc if T_bc is None else T_bc, float)
+        super().__init__(initial, camera_model, T_bc, start_time, images, frontend_options, failsafe,
+                         imu_calibration)
+        self.ekf = EkfVio(options or EkfOptions(), np.asarray(T_bc, float), camera=self.intrinsics)
+        self.ukf = Ukf(ukf_options or UkfOptions())
+        self.timing["front_update_us"] = []  # the UKF's pose updates with their replay
+
+    @property
+    def started(self) -> bool:
+        return self.ekf.initialized
+
+    def _last_frame_t(self) -> float:
+        return self.ekf.t_frame
+
+    def records(self) -> dict:
+        return {"vio": list(self.vio_estimates), "timing": {k: list(v) for k, v in self.timing.items()},
+                "health": dict(self.ekf.health), "recording": None}
+
+    def _start(self, initial: NavEstimate, tilt_sigma: float | None, s: ImuSample) -> NavEstimate:
+        from estimator.ekf import InitialSigmas
+        ekf_sigmas, ukf_sigmas = None, None
+        if tilt_sigma is not None:
+            e, u = InitialSigmas(), self.ukf.options.prior
+            ekf_sigmas = replace(e, rotation=max(e.rotation, tilt_sigma))
+            ukf_sigmas = replace(u, rotation=max(u.rotation, tilt_sigma))
+        self.ekf.initialize(initial, ekf_sigmas)
+        self.ukf.initialize(initial, ukf_sigmas)
+        return initial
+
+    def _propagate(self, s: ImuSample) -> NavEstimate:
+        self.ekf.add_imu(s)
+        t0 = time.perf_counter()
+        est = self.ukf.add_imu(s)
+        self.timing["front_us"].append(1e6 * (time.perf_counter() - t0))
+        return est
+
+    def _update(self, ff: FeatureFrame, gray: np.ndarray | None) -> None:
+        t0 = time.perf_counter()
+        est = self.ekf.add_frame(ff)
+        ms = 1e3 * (time.perf_counter() - t0)
+        self.timing["backend_frame_ms"].append(ms)
+        if est is None:
+            return
+        self.timing["backend_keyframe_ms"].append(ms)
+        self.vio_estimates.append(est)
+        h = self.ekf.health
+        self.monitor.on_keyframe(est.t, len(ff), h.get("resets", 0), est.cov)
+        t0 = time.perf_counter()
+        self.ukf.add_pose(est)  # stamped at the frame's capture: the UKF replays the samples since
+        self.timing["front_update_us"].append(1e6 * (time.perf_counter() - t0))

@@ -91,6 +91,10 @@ def run_flight(config: FlightConfig, progress: Callable[[float, float], None] | 
                                options=SmootherOptions(record_graph=record_graph),
                                start_time=mission.phase_window("takeoff")[0], images=config.camera == "render",
                                imu_calibration=imu_calibration_of(config))
+    elif config.estimator == "ekf":
+        from phonepilot.estimators import EkfStateSource
+        state_source = partial(EkfStateSource, camera_model=model, start_time=mission.phase_window("takeoff")[0],
+                               images=config.camera == "render", imu_calibration=imu_calibration_of(config))
     flight = LockstepFlight(
         mission, config.seed, params=params,
         room_builder=lambda c, seed: build_room(c, config.room, seed),
@@ -247,7 +251,7 @@ def write_run_folder(out: Path, config: FlightConfig, mission, result, images, r
                       "controller flew on, NED world")
         if vio is not None:
             write_tum(tmp / "estimate_vio.tum", PoseTrajectory(vio["vio_t"], vio["vio_p_w"], vio["vio_q_wxyz"]),
-                      header=f"{config.estimator}: the smoother's keyframe estimates (whole flight), NED world")
+                      header=f"{config.estimator}: the VIO backend's estimates (keyframes; whole flight), NED world")
         est_keys = ("p_est", "v_est", "q_est")  # on true state these equal the truth: leave them out
         arrays = {k: v for k, v in L.items() if config.estimator != "truth" or k not in est_keys}
         arrays.update(vio or {})  # keyframe rows: their own length, vio_t

@@ -206,7 +206,7 @@ def test_run_flight_hands_the_chosen_calibration_to_the_smoother(tmp_path, monke
     assert got == want
 
 
-def _tiny_flight(config, progress=None, recorder=None):
+def _tiny_flight(config, progress=None, recorder=None, record_graph=True):
     from phonepilot.experiments import build_mission
     from phonepilot.runner import LockstepFlight
     from sim.camera import CameraModel
