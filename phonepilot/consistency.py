@@ -1,7 +1,7 @@
-"""Consistency of the VIO covariance: the position NEES of the smoother's keyframe estimates over seeds.
+"""Consistency of the VIO covariance: the position NEES of the backend's estimates over seeds.
 
-``python -m phonepilot.consistency --seeds 10 [--experiment figure8 --speed 0.9] [--jobs 2]`` flies the
-experiment closed loop on the smoother (landmark camera) for seeds 0 .. n-1, takes each flight's mean position
+``python -m phonepilot.consistency --seeds 10 [--experiment figure8 --speed 0.9] [--jobs 2] [--estimator ekf]``
+flies the experiment closed loop on the smoother (or the EKF VIO + UKF; landmark camera) for seeds 0 .. n-1, takes each flight's mean position
 NEES (estimation.vio.nees_position_mean of :func:`phonepilot.fly.compute_metrics`: keyframes of the tracking
 phase, covariance rotated into the world, against the simulator's truth) and prints JSON: the per-seed means,
 their average, and the two-sided 95 % band of chi-square(3 n) / n, the band of an average of n independent
@@ -37,10 +37,11 @@ def nees_band(n_runs: int, level: float = 0.95, dof: int = DOF) -> tuple[float, 
     return float(chi2.ppf(a, dof * n_runs) / n_runs), float(chi2.ppf(1.0 - a, dof * n_runs) / n_runs)
 
 
-def seed_nees(experiment: str, speed: float, seed: int) -> dict[str, Any]:
-    """Fly one seed (smoother, landmark camera, no graph recording) and return its NEES summary."""
+def seed_nees(experiment: str, speed: float, seed: int, estimator: str = "smoother") -> dict[str, Any]:
+    """Fly one seed (the estimator's pipeline, landmark camera, no graph recording) and return its NEES
+    summary."""
     from phonepilot.fly import compute_metrics, run_flight
-    config = FlightConfig(experiment=experiment, speed=speed, estimator="smoother", camera="landmarks",
+    config = FlightConfig(experiment=experiment, speed=speed, estimator=estimator, camera="landmarks",
                           seed=seed).validate()
     mission, result, _, _, _ = run_flight(config, record_graph=False)
     m = compute_metrics(config, mission, result)
@@ -51,7 +52,7 @@ def seed_nees(experiment: str, speed: float, seed: int) -> dict[str, Any]:
 
 
 def consistency(seeds: Sequence[int], experiment: str = "figure8", speed: float = 0.9, jobs: int = 1,
-                level: float = 0.95) -> dict[str, Any]:
+                level: float = 0.95, estimator: str = "smoother") -> dict[str, Any]:
     """Fly every seed and compare the average of the per-seed mean position NEES with the chi-square band
     for len(seeds) runs. ``inside`` is true only when every flight gave a NEES and the average is in the band."""
     seeds = [int(s) for s in seeds]
@@ -59,14 +60,15 @@ def consistency(seeds: Sequence[int], experiment: str = "figure8", speed: float 
         raise ValueError("no seeds to fly")
     if jobs > 1:
         with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as ex:
-            runs = list(ex.map(seed_nees, [experiment] * len(seeds), [speed] * len(seeds), seeds))
+            runs = list(ex.map(seed_nees, [experiment] * len(seeds), [speed] * len(seeds), seeds,
+                               [estimator] * len(seeds)))
     else:
-        runs = [seed_nees(experiment, speed, s) for s in seeds]
+        runs = [seed_nees(experiment, speed, s, estimator) for s in seeds]
     values = [r["nees_position_mean"] for r in runs if r["nees_position_mean"] is not None]
     lo, hi = nees_band(len(seeds), level)
     avg = float(sum(values) / len(values)) if values else None
     missing = [r["seed"] for r in runs if r["nees_position_mean"] is None]
-    return {"experiment": experiment, "speed": speed if experiment != "step" else None, "estimator": "smoother",
+    return {"experiment": experiment, "speed": speed if experiment != "step" else None, "estimator": estimator,
             "camera": "landmarks", "seeds": seeds, "per_seed": runs,
             "nees_position_mean_per_seed": [r["nees_position_mean"] for r in runs],
             "nees_position_mean": avg, "level": level, "chi2_dof": DOF * len(seeds), "band": [lo, hi],
@@ -82,16 +84,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--experiment", choices=EXPERIMENTS, default="figure8", help="default figure8")
     p.add_argument("--speed", type=float, default=0.9, help="peak speed [m/s] (default 0.9; step ignores it)")
     p.add_argument("--jobs", type=int, default=1, help="flights in parallel (processes; default 1)")
+    p.add_argument("--estimator", choices=("smoother", "ekf"), default="smoother",
+                   help="the pipeline: smoother (default) or ekf (the paper's EKF VIO + UKF)")
     a = p.parse_args(argv)
     if a.seeds < 1 or a.first_seed < 0 or a.jobs < 1:
         p.error("--seeds and --jobs must be >= 1, --first-seed >= 0")
     if not math.isfinite(a.speed):
         p.error("--speed must be finite")
     try:
-        FlightConfig(experiment=a.experiment, speed=a.speed, estimator="smoother", camera="landmarks").validate()
+        FlightConfig(experiment=a.experiment, speed=a.speed, estimator=a.estimator, camera="landmarks").validate()
     except ConfigError as e:
         p.error(str(e))
-    out = consistency(range(a.first_seed, a.first_seed + a.seeds), a.experiment, a.speed, a.jobs)
+    out = consistency(range(a.first_seed, a.first_seed + a.seeds), a.experiment, a.speed, a.jobs,
+                      estimator=a.estimator)
     print(json.dumps(out, indent=2))
     return 0 if out["inside"] else 1
 

@@ -21,7 +21,7 @@ def test_band_holds_95_percent_of_averages_of_chi_square_3_draws():
 
 def test_verdict_needs_every_seed_and_the_average_in_the_band(monkeypatch):
     values = {0: 2.0, 1: 4.0, 2: 3.0}
-    monkeypatch.setattr(cons, "seed_nees", lambda e, s, seed: {"seed": seed, "nees_position_mean": values[seed]})
+    monkeypatch.setattr(cons, "seed_nees", lambda e, s, seed, est="smoother": {"seed": seed, "nees_position_mean": values[seed]})
     out = cons.consistency([0, 1, 2])
     assert out["nees_position_mean"] == pytest.approx(3.0) and out["inside"]
     assert out["band"] == list(cons.nees_band(3)) and out["chi2_dof"] == 9
@@ -51,3 +51,12 @@ def test_position_nees_over_10_seeds_is_inside_the_chi_square_band():
     per_seed = [round(x, 2) for x in out["nees_position_mean_per_seed"]]
     assert lo <= out["nees_position_mean"] <= hi, (f"mean position NEES {out['nees_position_mean']:.2f} outside "
                                                    f"[{lo:.2f}, {hi:.2f}]; per seed {per_seed}")
+
+
+@pytest.mark.slow
+def test_ekf_position_nees_over_10_seeds_is_at_most_twice_the_chi_square_mean():
+    """Issue 4, a fair baseline: the EKF VIO's position NEES (landmark camera, 0.9 m/s figure-8, flown on the
+    EKF + UKF), averaged over 10 seeds, at most 2 x 3 (twice the 3-dof mean)."""
+    out = cons.consistency(range(10), "figure8", 0.9, jobs=2, estimator="ekf")
+    assert out["estimator"] == "ekf" and not out["seeds_without_nees"], out["per_seed"]
+    assert out["nees_position_mean"] <= 2 * cons.DOF, [round(x, 2) for x in out["nees_position_mean_per_seed"]]
