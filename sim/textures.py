@@ -7,8 +7,12 @@ Kinds:
 - ``natural``: multi-scale band-limited noise + random grey blobs + gravel, histogram-equalised (high contrast,
   hundreds of Shi-Tomasi corners when rendered at 320 x 240).
 - ``stripes``: repeated vertical lines (the CES backdrop): strong edges, few corners.
-- ``plain``: a plain-ish, low-contrast surface (stage floor, curtains).
+- ``plain``: a plain-ish, low-contrast surface (curtains).
 - ``white``: uniform white (tests, markers).
+- ``skyline``: the CES backdrop, a city skyline drawn in repeated vertical lines (window columns of buildings of
+  random widths and heights) with only a few good features: the roof corners and a few lit signs. One tile is
+  meant to span the backdrop's height (the buildings stand on the bottom edge, v = 0); periodic along u only.
+- ``carpet``: a stage floor's low-contrast carpet (faint fine-grained noise: weak corners).
 """
 from __future__ import annotations
 
@@ -20,7 +24,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-KINDS = ("natural", "stripes", "plain", "white")
+KINDS = ("natural", "stripes", "plain", "white", "skyline", "carpet")
 _VERSION = "4"  # bump when a generator changes, so stale caches are not reused
 
 
@@ -96,6 +100,45 @@ def _plain(rng: np.random.Generator, size: int) -> np.ndarray:
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
+def _skyline(rng: np.random.Generator, size: int) -> np.ndarray:
+    """City skyline of striped buildings on a light sky, uint8 (size, size); row 0 is the top (sky). Lengths are
+    in fractions of the tile (3 m on the CES stage): window columns 15-30 cm apart, buildings 30-80 cm wide."""
+    sky = np.linspace(235.0, 205.0, size)[:, None] * np.ones((1, size))
+    img = sky.copy()
+    x0 = 0
+    widths = []
+    while x0 < size:  # buildings side by side, wrapped so the tile is periodic along u
+        w = int(rng.uniform(0.10, 0.27) * size)
+        widths.append(w)
+        x0 += w
+    x0 = int(rng.integers(0, size))
+    for w in widths:
+        top = int(rng.uniform(0.08, 0.65) * size)  # building height 35-92 % of the tile
+        facade = float(rng.uniform(120, 170))
+        period = max(4, int(rng.uniform(0.05, 0.10) * size))
+        line = max(2, period // 3)
+        cols = (np.arange(w) % period) < line
+        shade = np.where(cols, facade - rng.uniform(60, 90), facade)
+        xs = (x0 + np.arange(w)) % size
+        img[top:, xs] = shade[None, :]
+        x0 += w
+    for _ in range(int(rng.integers(4, 8))):  # a few lit signs: the good features
+        h, w = (rng.uniform(0.02, 0.05, 2) * size).astype(int) + 2
+        y, x = int(rng.uniform(0.35, 0.9) * size), int(rng.integers(0, size))
+        img[y:y + h, (x + np.arange(w)) % size] = float(rng.uniform(235, 255))
+    pad = 8
+    wide = np.concatenate([img[:, -pad:], img, img[:, :pad]], axis=1)  # wrap along u by hand
+    img = cv2.GaussianBlur(wide, (0, 0), max(0.6, size / 1024.0), borderType=cv2.BORDER_REFLECT)[:, pad:-pad]
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def _carpet(rng: np.random.Generator, size: int) -> np.ndarray:
+    """Low-contrast carpet: grey 85 with fine noise of std 9 levels, uint8 (size, size)."""
+    s = size / 256.0
+    img = 85.0 + 9.0 * _periodic_noise(rng, size, 3 * s, 24 * s, beta=0.5)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
 def generate(kind: str, seed: int = 0, size: int = 256) -> np.ndarray:
     """The texture as a uint8 RGB array (size, size, 3). Deterministic in (kind, seed, size)."""
     if kind not in KINDS:
@@ -109,6 +152,10 @@ def generate(kind: str, seed: int = 0, size: int = 256) -> np.ndarray:
         grey = _stripes(rng, size)
     elif kind == "plain":
         grey = _plain(rng, size)
+    elif kind == "skyline":
+        grey = _skyline(rng, size)
+    elif kind == "carpet":
+        grey = _carpet(rng, size)
     else:
         grey = np.full((size, size), 255, np.uint8)
     return np.repeat(grey[:, :, None], 3, axis=2)

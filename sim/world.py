@@ -15,10 +15,11 @@ import pybullet as p
 from sim.frames import D
 from sim.textures import cached_text_file, texture_path
 
-ROOMS = ("grasp_lab", "ces_stage")
+ROOMS = ("grasp_lab", "ces_stage", "ces_stripes")
 RAY_GROUP = 0x10
 """Collision-filter group bit of every room body (use as ``collisionFilterMask`` in ray tests)."""
 _WALL_THICKNESS = 0.2  # m, collision slabs behind each surface
+_TEXTURE_SCALE = {"skyline": 4}  # texture size multiple: the skyline's tile spans 3 m, not about 1 m
 
 
 class RoomError(ValueError):
@@ -206,15 +207,25 @@ def _grasp_lab() -> _Spec:
 
 def _ces_stage() -> _Spec:
     lo, hi = np.array([-3.0, -2.5, -3.0]), np.array([3.0, 2.5, 0.0])
-    # curtains -x; the striped backdrop at +x; curtains -y, +y; ceiling; a plain floor
-    # few landmarks: the backdrop's lines have few good corners and the floor is plain
-    looks = [("plain", 2.0, 30), ("stripes", 1.0, 70), ("plain", 2.0, 30), ("plain", 2.0, 30),
-             ("plain", 2.0, 10), ("plain", 1.5, 90)]
+    # curtains -x; the skyline backdrop at +x (one tile spans its 3 m height); curtains -y, +y; ceiling; carpet
+    # few landmarks: the backdrop's lines have few good corners and the carpet's are weak
+    looks = [("plain", 2.0, 30), ("skyline", 3.0, 70), ("plain", 2.0, 30), ("plain", 2.0, 30),
+             ("plain", 2.0, 10), ("carpet", 1.5, 90)]
     return _Spec(lo, hi, _room_elements(lo, hi, looks), [], np.array([-1.0, -1.5, -2.0]),
                  np.array([1.0, 1.5, 0.0]))
 
 
-_BUILDERS = {"grasp_lab": _grasp_lab, "ces_stage": _ces_stage}
+def _ces_stripes() -> _Spec:
+    """The CES stage at its worst: a backdrop of pure vertical lines (no corners at all) over a plain floor. No
+    VIO can hold its state here; it is the feature-starved case that failsafes must land from."""
+    spec = _ces_stage()
+    looks = [("plain", 2.0, 30), ("stripes", 1.0, 70), ("plain", 2.0, 30), ("plain", 2.0, 30),
+             ("plain", 2.0, 10), ("plain", 1.5, 90)]
+    return _Spec(spec.interior_lo, spec.interior_hi, _room_elements(spec.interior_lo, spec.interior_hi, looks), [],
+                 spec.flight_lo, spec.flight_hi)
+
+
+_BUILDERS = {"grasp_lab": _grasp_lab, "ces_stage": _ces_stage, "ces_stripes": _ces_stripes}
 
 
 def _sample_landmarks(surfaces: list[Surface], rng: np.random.Generator,
@@ -234,7 +245,8 @@ def _sample_landmarks(surfaces: list[Surface], rng: np.random.Generator,
 def build_room(client_id: int, name: str, seed: int = 0, texture_size: int = 256) -> RoomInfo:
     """Create the room ``name`` in pybullet client ``client_id`` and return its :class:`RoomInfo`.
 
-    ``seed`` picks the textures and the landmark map (deterministic). Rooms: 'grasp_lab', 'ces_stage'.
+    ``seed`` picks the textures and the landmark map (deterministic). Rooms: 'grasp_lab', 'ces_stage' (the CES skyline
+    backdrop: repeated vertical lines, a few good features), 'ces_stripes' (pure vertical lines: none).
     """
     if name not in _BUILDERS:
         raise RoomError(f"unknown room {name!r}; valid rooms: {', '.join(ROOMS)}")
@@ -254,7 +266,8 @@ def build_room(client_id: int, name: str, seed: int = 0, texture_size: int = 256
         col = p.createCollisionShape(p.GEOM_BOX, halfExtents=((el.hi - el.lo) / 2.0).tolist(), physicsClientId=cid)
         body = p.createMultiBody(baseMass=0, baseCollisionShapeIndex=col, baseVisualShapeIndex=vis,
                                  basePosition=center_p.tolist(), physicsClientId=cid)
-        tex = p.loadTexture(str(texture_path(kind, 1000 * int(seed) + el.texture_seed, texture_size)),
+        size = texture_size * _TEXTURE_SCALE.get(kind, 1)
+        tex = p.loadTexture(str(texture_path(kind, 1000 * int(seed) + el.texture_seed, size)),
                             physicsClientId=cid)
         p.changeVisualShape(body, -1, textureUniqueId=tex, rgbaColor=[1, 1, 1, 1], physicsClientId=cid)
         # static: group 2 (static) | RAY_GROUP; collide with everything but other statics

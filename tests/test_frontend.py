@@ -48,6 +48,11 @@ def ces_images() -> list[np.ndarray]:
     return _render("ces_stage", N_FRAMES)
 
 
+@pytest.fixture(scope="module")
+def stripes_images() -> list[np.ndarray]:
+    return _render("ces_stripes", N_FRAMES)
+
+
 def run(images, options: FrontendOptions = FrontendOptions(), gyro: bool = False) -> list[FeatureFrame]:
     fe = Frontend(intrinsics_from_model(MODEL), options)
     return [fe.process(k * DT, img, relative_pose(k - 1, k)[0] if (gyro and k) else None)
@@ -156,10 +161,16 @@ def test_ces_stage_gives_fewer_tracks_and_no_wrong_ones(grasp_images, ces_images
     gyro = run(ces_images, gyro=True)
     err = all_pair_errors(gyro)
     assert len(err) == 0 or err.max() < 5e-3
+
+
+def test_pure_stripes_give_no_wrong_tracks_but_a_naive_front_end_hops_them(stripes_images):
+    fe = run(stripes_images, gyro=True)
+    err = all_pair_errors(fe)
+    assert len(err) == 0 or err.max() < 5e-3
     # the control: without the uniqueness test the stripe ends are tracked, and some of them hop stripes (with a
     # full-pyramid backward pass, which can hop back with them; the default one-level pass catches more hops)
-    naive = run(ces_images, FrontendOptions(distinct_radius_px=0, min_eigenvalue=0.01, klt_levels_backward=3))
-    assert np.mean([len(f) for f in naive]) > n_ces
+    naive = run(stripes_images, FrontendOptions(distinct_radius_px=0, min_eigenvalue=0.01, klt_levels_backward=3))
+    assert np.mean([len(f) for f in naive]) > np.mean([len(f) for f in fe])
     assert all_pair_errors(naive).max() > 5e-3
 
 

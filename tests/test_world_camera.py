@@ -57,6 +57,21 @@ def test_natural_texture_has_corners_and_stripes_have_none():
     assert seam < 2.0 * inside
 
 
+def test_skyline_is_vertical_lines_with_few_corners_and_wraps_along_u():
+    sky = generate("skyline", 0, 1024)[:, :, 0].astype(float)
+    natural = generate("natural", 0, 1024)[:, :, 0]
+    # per texel a few corners: far fewer than the natural texture (the roofs and the signs), but not none
+    assert 10 < _corners(sky.astype(np.uint8)) < _corners(natural) / 5
+    # repeated vertical lines: the strong gradients run across u, not along v
+    gx, gy = np.abs(np.diff(sky, axis=1)), np.abs(np.diff(sky, axis=0))
+    assert (gx > 10).sum() > 5 * (gy > 10).sum()
+    # periodic along u (the tile repeats across the 5 m backdrop), light sky at the top (row 0), buildings below
+    assert np.abs(sky[:, 0] - sky[:, -1]).mean() < 2.0 * gx.mean()
+    assert sky[:20].mean() > 200 and sky[-20:].mean() < 170
+    carpet = generate("carpet", 0)[:, :, 0]
+    assert 3 < carpet.std() < 15  # low contrast
+
+
 # rooms ---------------------------------------------------------------------------------------------------
 
 def test_unknown_room_lists_valid_names(client):
@@ -72,7 +87,7 @@ def _distance_to_box_surface(q: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> f
     return float(np.linalg.norm(np.maximum(np.maximum(lo - q, q - hi), 0.0)))
 
 
-@pytest.mark.parametrize("name", ["grasp_lab", "ces_stage"])
+@pytest.mark.parametrize("name", ["grasp_lab", "ces_stage", "ces_stripes"])
 def test_room_geometry_and_landmarks(client, name):
     room = build_room(client, name, seed=1)
     assert room.contains(np.array([0.0, 0.0, -1.0]))
@@ -207,7 +222,7 @@ def test_rendered_rooms_corner_counts(client):
     m = CameraModel()
     R_wc, p_wc = _centre_pose(m)
     counts = {}
-    for name in ("grasp_lab", "ces_stage"):
+    for name in ("grasp_lab", "ces_stage", "ces_stripes"):
         cid = p.connect(p.DIRECT)
         try:
             build_room(cid, name)
@@ -218,6 +233,8 @@ def test_rendered_rooms_corner_counts(client):
         counts[name] = _corners(gray)
     assert counts["grasp_lab"] > 300
     assert counts["ces_stage"] < counts["grasp_lab"] / 3
+    assert 10 < counts["ces_stage"]  # the skyline's few good features
+    assert counts["ces_stripes"] < counts["ces_stage"] / 2
 
 
 def test_render_noise_uses_given_generator(client):
