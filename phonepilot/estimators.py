@@ -251,8 +251,10 @@ class EkfStateSource(VioStateSource):
                  start_time: float = 0.0, images: bool = False, frontend_options: FrontendOptions | None = None,
                  failsafe: FailsafeOptions = FailsafeOptions(), imu_calibration: ImuCalibration | None = None,
                  T_bc: np.ndarray | None = None):
-        """options: EkfOptions (default EkfOptions()); ukf_options: UkfOptions (default UkfOptions());
-        T_bc (4, 4): the camera in the body (default the camera model's, else SmootherOptions().T_bc)."""
+        """options: EkfOptions (default EkfOptions.for_images() with images, else EkfOptions(): KLT tracks on
+        rendered images drift, the landmark camera's points do not); ukf_options: UkfOptions (default
+        UkfOptions()); T_bc (4, 4): the camera in the body (default the camera model's, else
+        SmootherOptions().T_bc)."""
         from estimator.ekf import EkfOptions, EkfVio
         from estimator.ukf import Ukf, UkfOptions
         if T_bc is None:
@@ -260,7 +262,9 @@ class EkfStateSource(VioStateSource):
             T_bc = np.asarray(SmootherOptions().T_bc if T_bc is None else T_bc, float)
         super().__init__(initial, camera_model, T_bc, start_time, images, frontend_options, failsafe,
                          imu_calibration)
-        self.ekf = EkfVio(options or EkfOptions(), np.asarray(T_bc, float), camera=self.intrinsics)
+        if options is None:
+            options = EkfOptions.for_images() if images else EkfOptions()
+        self.ekf = EkfVio(options, np.asarray(T_bc, float), camera=self.intrinsics)
         self.ukf = Ukf(ukf_options or UkfOptions())
         self.timing["front_update_us"] = []  # the UKF's pose updates with their replay
 
@@ -275,12 +279,40 @@ class EkfStateSource(VioStateSource):
         return {"vio": list(self.vio_estimates), "timing": {k: list(v) for k, v in self.timing.items()},
                 "health": dict(self.ekf.health), "recording": None}
 
+    static_bias_inflation = 3.0
+    """After a static start the EKF's initial gyro-bias sigma, and its accelerometer-bias sigma along gravity,
+    are this many times what the pad's mean readings leave of them (floored, capped at the prior's) [-]."""
+    static_gyro_bias_floor = 2e-4
+    """Least gyro-bias sigma after a static start [rad/s] (10 s of the design's bias walk, 2e-5 rad/s^2/sqrt(Hz),
+    times 3)."""
+    uncalibrated_scale_error = 5e-3
+    """Scale/misalignment error per entry of an IMU without a calibration (or one that does not state its
+    residual) [-]: the design's 0.5 %."""
+
+    def _static_bias_sigmas(self) -> tuple[float, float]:
+        """(gyro bias [rad/s], accel bias along gravity [m/s^2]) sigmas the static start leaves: the standard
+        error of the pad's mean gyro reading, and for the accelerometer the scale error along gravity (the
+        calibration's residual per entry, else ``uncalibrated_scale_error``, times g) with its magnitude's
+        standard error; each times ``static_bias_inflation``, capped at the prior's sigmas."""
+        p = self.ekf.options.prior
+        acc = np.array([a for a, _ in self._static[20:]])
+        gyro = np.array([g for _, g in self._static[20:]])
+        k, n = self.static_bias_inflation, len(gyro)
+        sem_g = float(np.max(np.std(gyro, axis=0))) / np.sqrt(n)
+        b_g = min(p.gyro_bias, max(k * sem_g, self.static_gyro_bias_floor))
+        res = getattr(self.imu_calibration, "residual_std", None)
+        scale = res if res is not None else self.uncalibrated_scale_error
+        sem_a = float(np.std(np.linalg.norm(acc, axis=1))) / np.sqrt(n)
+        b_a = min(p.accel_bias, k * float(np.hypot(scale * GRAVITY, sem_a)))
+        return b_g, b_a
+
     def _start(self, initial: NavEstimate, tilt_sigma: float | None, s: ImuSample) -> NavEstimate:
-        from estimator.ekf import InitialSigmas
         ekf_sigmas, ukf_sigmas = None, None
         if tilt_sigma is not None:
-            e, u = InitialSigmas(), self.ukf.options.prior
-            ekf_sigmas = replace(e, rotation=max(e.rotation, tilt_sigma))
+            e, u = self.ekf.options.prior, self.ukf.options.prior
+            b_g, b_a = self._static_bias_sigmas()
+            ekf_sigmas = replace(e, rotation=max(e.rotation, tilt_sigma), gyro_bias=b_g,
+                                 accel_bias_along_gravity=b_a)
             ukf_sigmas = replace(u, rotation=max(u.rotation, tilt_sigma))
         self.ekf.initialize(initial, ekf_sigmas)
         self.ukf.initialize(initial, ukf_sigmas)

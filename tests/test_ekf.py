@@ -4,6 +4,7 @@ covariance convention, bad input."""
 from __future__ import annotations
 
 import copy
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -278,6 +279,93 @@ def test_pixel_noise_follows_the_lens_distortion():
     Wi = camera.inflate(W, 0.01)
     for w, wi in zip(W, Wi):
         assert np.allclose(np.linalg.inv(wi.T @ wi), np.linalg.inv(w.T @ w) + 1e-4 * np.eye(2))
+
+
+def test_drift_whitening_whitens_white_noise_plus_a_random_walk():
+    """drift_whitening's (2n, 2n) matrix L whitens the covariance it documents (white noise W_white^-1 W_white^-T
+    per observation plus ratio^2 min(f_i, f_j) W_i^-1 W_j^-T), built here term by term; with ratio 0 it is the
+    block diagonal of the per-observation whitening."""
+    rng = np.random.default_rng(4)
+    xy = rng.uniform(-0.8, 0.8, (5, 2))
+    W = camera.whitening(CAMERA, xy, 0.5 / CAMERA.fx)
+    W_white = camera.inflate(W, 2e-3)
+    frames, ratio = np.array([4, 3, 2, 1, 0]), 0.3
+    L = camera.drift_whitening(W_white, W, ratio ** 2 * frames)
+    C = np.zeros((10, 10))
+    for i in range(5):
+        for j in range(5):
+            C[2 * i:2 * i + 2, 2 * j:2 * j + 2] = (ratio ** 2 * min(frames[i], frames[j])
+                                                   * np.linalg.inv(W[i]) @ np.linalg.inv(W[j]).T)
+        Wi = np.linalg.inv(W_white[i])
+        C[2 * i:2 * i + 2, 2 * i:2 * i + 2] += Wi @ Wi.T
+    assert np.allclose(L @ C @ L.T, np.eye(10), atol=1e-9)
+    L0 = camera.drift_whitening(W_white, W, 0.0 * frames)
+    r = rng.normal(size=10)
+    assert np.allclose(upd.whiten(L0, r)[0], upd.whiten(W_white, r)[0], atol=1e-9)
+
+
+def _drifted(data: dict, sigma_px: float, seed: int = 3) -> dict:
+    """The recording's landmark tracks with a random walk of sigma_px [px] per frame and coordinate added to each
+    track's pixels (as KLT tracks drift off their point), from zero at the track's first frame."""
+    rng = np.random.default_rng(seed)
+    walk: dict[int, np.ndarray] = {}
+    frames = []
+    for fr in data["frames"]:
+        ids = fr.track_ids.tolist()
+        d = np.array([walk.setdefault(j, np.zeros(2)) for j in ids]).reshape(-1, 2)
+        for j in ids:
+            walk[j] = walk[j] + rng.normal(0.0, sigma_px, 2)
+        uv = fr.uv + d
+        frames.append(FeatureFrame(fr.t, fr.track_ids, uv, CAMERA.undistort(uv)))
+    return dict(data, frames=frames)
+
+
+def test_drifting_tracks_are_consistent_with_the_drift_model(noisy):
+    """Landmark tracks with a 0.1 px per frame random walk added (the rendered camera's KLT drift is 0.07 px),
+    pad to 10 s: the white-noise filter reads the drift as motion and is overconfident (measured NEES 39, RMSE
+    9/17/35 mm), with ``track_drift_sigma`` at the walk's sigma it is consistent (NEES 1.5, 4/6/12 mm)."""
+    data = _drifted(noisy, 0.1)
+    res = {}
+    for drift in (0.0, 0.1 / CAMERA.fx):
+        ekf, out = run(data, 2.9, 10.0, EkfVio(EkfOptions(track_drift_sigma=drift), T_BC, CAMERA))
+        e = np.array([a.p_w - b.p_w for a, b in out])
+        P_w = position_covariance_world(np.array([a.R_wb for a, _ in out]), np.array([a.cov for a, _ in out]))
+        res[drift > 0] = (np.sqrt(np.mean(e ** 2, axis=0)), nees(e, P_w).mean())
+        assert ekf.health["update_failures"] == 0
+    print("white: RMSE", res[False][0], "NEES", res[False][1], "drift model: RMSE", res[True][0], "NEES", res[True][1])
+    assert res[False][1] > 15.0 and res[True][1] < 6.0, res
+    assert np.linalg.norm(res[True][0]) < 0.6 * np.linalg.norm(res[False][0]), res
+
+
+def test_image_options_change_only_the_track_noise():
+    """EkfOptions.for_images() is the defaults with the measured KLT noise (larger pixel sigma, the drift on);
+    changes on top win; a negative drift is refused."""
+    o, d = EkfOptions.for_images(), EkfOptions()
+    assert o.track_drift_sigma > 0 and o.pixel_sigma > d.pixel_sigma
+    assert replace(o, pixel_sigma=d.pixel_sigma, track_drift_sigma=0.0, track_drift_per_motion=0.0) == d
+    assert EkfOptions.for_images(max_slam=3).max_slam == 3
+    with pytest.raises(EkfError, match="track_drift_sigma"):
+        EkfOptions(track_drift_sigma=-1e-3)
+
+
+def test_state_source_takes_image_options_and_the_static_gyro_bias(noisy):
+    """EkfStateSource: the image options with rendered images, the defaults with the landmark camera; after the
+    static start on the pad the EKF's gyro-bias sigma is 3 standard errors of the pad's mean gyro reading (about
+    3e-4 rad/s on 2.9 s of the phone IMU) instead of the prior's 1e-2."""
+    from phonepilot.estimators import EkfStateSource
+    from estimator.ekf.state import BG
+    init = truth(noisy["log"], 0.0)
+    assert EkfStateSource(init, CameraModel(), images=True).ekf.options == EkfOptions.for_images()
+    src = EkfStateSource(init, CameraModel(), start_time=2.9)
+    assert src.ekf.options == EkfOptions()
+    for s in noisy["imu"][:int(2.9 * 200) + 2]:
+        src.on_imu(s)
+    assert src.started
+    sig = np.sqrt(np.diag(src.ekf.state.P[BG, BG]))
+    gyro = np.array([s.gyro_b for s in noisy["imu"][20:int(2.9 * 200)]])
+    sem = np.max(np.std(gyro, axis=0)) / np.sqrt(len(gyro))
+    assert np.allclose(sig, max(3.0 * sem, 2e-4), rtol=0.05), (sig, sem)
+    assert sig[0] < 1e-3
 
 
 # --------------------------------------------------------------------------------------------- output

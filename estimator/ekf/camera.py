@@ -44,3 +44,28 @@ def inflate(W: np.ndarray, s: float) -> np.ndarray:
     C[:, 0, 0] += s * s
     C[:, 1, 1] += s * s
     return np.linalg.inv(np.linalg.cholesky(C))
+
+
+def drift_whitening(W_white: np.ndarray, W: np.ndarray, walk: np.ndarray) -> np.ndarray:
+    """Whitening (2n, 2n) of a track's window of n observations whose noise is white, with whitening W_white
+    (n, 2, 2) per observation, plus a random walk from a reference observation: walk (n,) [-] the walk's variance
+    at each observation (0 at the reference, all observations on one side of it) in units of the pixel noise of
+    W (n, 2, 2), so that the walk's covariance between observations i and j is min(walk_i, walk_j) W_i^-1 W_j^-T."""
+    n = len(W)
+    Wi = np.linalg.inv(W_white)
+    B = np.linalg.inv(W)  # (n, 2, 2)
+    m = np.minimum.outer(walk, walk).astype(float)  # (n, n)
+    R = np.einsum("ij,iab,jcb->iajc", m, B, B).reshape(2 * n, 2 * n)
+    idx = np.arange(n)
+    R4 = R.reshape(n, 2, n, 2)
+    R4[idx, :, idx, :] += Wi @ np.swapaxes(Wi, 1, 2)
+    L = np.linalg.cholesky(R)
+    return np.linalg.solve(L, np.eye(2 * n))
+
+
+def drift_variance(xy: np.ndarray, frames: np.ndarray, sigma_frame: float, sigma_motion: float) -> np.ndarray:
+    """The drift's variance (n,) at each of a track's observations xy (n, 2) (normalised, frames (n,) [-] their
+    frame numbers, in time order) counted back from the newest: each step from one observation to the next adds
+    sigma_frame^2 per frame plus sigma_motion^2 per unit of its image path |xy_k+1 - xy_k| (normalised units)."""
+    steps = sigma_frame ** 2 * np.diff(frames) + sigma_motion ** 2 * np.linalg.norm(np.diff(xy, axis=0), axis=1)
+    return np.r_[np.cumsum(steps[::-1])[::-1], 0.0]

@@ -74,8 +74,11 @@ class EkfVio:
         self.t_frame = -math.inf
         self._tracks: dict[int, list[tuple[int, np.ndarray, np.ndarray]]] = {}  # id -> [(clone, xy, W (2, 2))]
         self._slam_miss: dict[int, int] = {}  # SLAM feature -> consecutive gate failures
+        self._slam_xy: dict[int, np.ndarray] = {}  # SLAM feature -> its last observation (xy)
         self._cid = 0
         self._chi2 = upd.Chi2Table(options.chi2_quantile)
+        g = options.gate_pixel_sigma
+        self._gate_noise = 1.0 if g is None else (g / options.pixel_sigma) ** 2  # the gate's noise, whitened
         self.health = {"n_tracks": 0, "n_slam": 0, "n_clones": 0, "n_msckf_updates": 0, "n_msckf_total": 0,
                        "n_slam_updates": 0, "slam_initialized": 0, "rejected": 0, "triangulation_failures": 0,
                        "last_update_ms": 0.0, "frames": 0, "imu_extrapolated": 0, "iterations": 0,
@@ -127,6 +130,9 @@ class EkfVio:
         P0[0:9, 0:9] = T @ C @ T.T
         P0[BG, BG] = np.eye(3) * s.gyro_bias ** 2
         P0[BA, BA] = np.eye(3) * s.accel_bias ** 2
+        if s.accel_bias_along_gravity is not None:  # a static start measured the bias along gravity
+            u = R.T[:, 2]  # gravity's direction (world e3, NED down) in the body
+            P0[BA, BA] += (s.accel_bias_along_gravity ** 2 - s.accel_bias ** 2) * np.outer(u, u)
         P0[G, G] = np.eye(3) * s.gravity ** 2
         k = N_BASE
         if ext:
@@ -137,7 +143,7 @@ class EkfVio:
             P0[k:k + 18, k:k + 18] = np.eye(18) * s.intrinsics ** 2
         self.state = FilterState(state.t, R, state.p_w, state.v_w, np.array([0.0, 0.0, o.gravity]), state.b_g,
                                  state.b_a, self.T_bc, P0, ext, intr)
-        self._tracks, self._slam_miss = {}, {}
+        self._tracks, self._slam_miss, self._slam_xy = {}, {}, {}
         self.t_frame = float(state.t)
         while len(self._imu) > 1 and self._imu[0][1] <= self.state.t:
             self._imu.popleft()
@@ -171,13 +177,14 @@ class EkfVio:
         cid = self._cid
         self._cid += 1
         st.augment_clone(cid)
-        backup = (st.copy(), {j: list(obs) for j, obs in self._tracks.items()}, dict(self._slam_miss))
+        backup = (st.copy(), {j: list(obs) for j, obs in self._tracks.items()}, dict(self._slam_miss),
+                  dict(self._slam_xy))
         try:
             self._camera_update(cid, ids.tolist(), xy, cam_noise.whitening(self.camera, xy, o.pixel_sigma))
             if not (np.all(np.isfinite(st.P[:9, :9])) and np.all(np.isfinite(st.p_w))):
                 raise FloatingPointError("non-finite covariance")
         except (np.linalg.LinAlgError, FloatingPointError) as e:  # keep the propagated state, skip the frame
-            self.state, self._tracks, self._slam_miss = backup
+            self.state, self._tracks, self._slam_miss, self._slam_xy = backup
             st = self.state
             self.health["update_failures"] += 1
             self.health["last_error"] = f"{type(e).__name__}: {e}"
@@ -213,8 +220,19 @@ class EkfVio:
         for f in lost_slam:
             self._slam_miss.pop(f, None)
         # SLAM observations, gated at the prior (those that fail too often leave after the update)
+        for f in [f for f in self._slam_xy if f not in st.slam]:
+            del self._slam_xy[f]
         drop, rows_slam = [], []
         for row, j in enumerate(ids):
+            if j in st.slam and (o.track_drift_sigma > 0 or o.track_drift_per_motion > 0):
+                # the track's drift since its last frame: the SLAM feature's bearing walks
+                step = float(np.linalg.norm(xy[row] - self._slam_xy.get(j, xy[row])))
+                var = o.track_drift_sigma ** 2 + o.track_drift_per_motion ** 2 * step
+                k = st.slam_index(j)
+                st.P[k, k] += var
+                st.P[k + 1, k + 1] += var
+            if j in st.slam:
+                self._slam_xy[j] = xy[row].copy()
             if j not in st.slam:
                 self._tracks.setdefault(j, []).append((cid, xy[row], W[row]))
             elif st.slam[j].f[2] <= 1.0 / o.max_depth ** 2:  # at or beyond infinity: rho went non-positive
@@ -226,7 +244,7 @@ class EkfVio:
             fids = [ids[k] for k in rows_slam]
             r, H, cols, depth = slam.slam_jacobians(st, fids, cid, xy[rows_slam], W[rows_slam])
             in_range = (depth >= o.min_depth) & (depth <= o.max_depth)
-            ok = in_range & (slam.mahalanobis_2(st, r, H, cols) <= self._chi2(2))
+            ok = in_range & (slam.mahalanobis_2(st, r, H, cols, self._gate_noise) <= self._chi2(2))
             for k, j in enumerate(fids):
                 if not in_range[k]:
                     drop.append(j)
@@ -251,7 +269,7 @@ class EkfVio:
             at_old = [(j, obs) for j, obs in self._tracks.items() if obs and obs[0][0] == old
                       and len(obs) >= o.min_track_obs]
             for j, obs in sorted(at_old, key=lambda jo: -len(jo[1])):
-                if room > 0 and len(obs) >= o.slam_min_obs:
+                if room > 0 and len(obs) >= o.slam_min_obs and _image_path(obs) <= o.slam_max_image_path:
                     slam_new.append((j, obs))
                     room -= 1
                 else:
@@ -339,18 +357,31 @@ class EkfVio:
                 return None
             p_f = p_init
         r, Hx, cols, Hf, _ = upd.point_jacobians(st, cids, xy, p_f)
+        W_white = W
         if o.depth_coupling_inflation > 0:  # the neglected depth x baseline term, as extra noise
             R_wc, p_wc = upd.camera_poses(st, cids)
             i0, i1 = st.clone_index(cids[0]) + 3, st.clone_index(cids[-1]) + 3
             C = st.P[i0:i0 + 3, i0:i0 + 3] + st.P[i1:i1 + 3, i1:i1 + 3] - 2.0 * st.P[i0:i0 + 3, i1:i1 + 3]
             s_base = math.sqrt(max(float(np.max(np.linalg.eigvalsh(0.5 * (C + C.T)))), 0.0))
             s_rho = upd.inverse_depth_sigma(R_wc, p_wc, p_f, o)
-            W = cam_noise.inflate(W, o.depth_coupling_inflation * s_rho * s_base)
-        r2, H2, _ = upd.nullspace_project(*upd.whiten(W, r, Hx, Hf))
-        if p_init is None and upd.mahalanobis(st, r2, H2, cols) > self._chi2(len(r2)):
+            W_white = cam_noise.inflate(W, o.depth_coupling_inflation * s_rho * s_base)
+        Wt = self._track_whitening(W_white, W, cids, xy)
+        r2, H2, _ = upd.nullspace_project(*upd.whiten(Wt, r, Hx, Hf))
+        if p_init is None and upd.mahalanobis(st, r2, H2, cols, self._gate_noise) > self._chi2(len(r2)):
             self.health["rejected"] += 1
             return None
         return r2, H2, cols, p_f
+
+    def _track_whitening(self, W_white: np.ndarray, W: np.ndarray, cids: list[int], xy: np.ndarray) -> np.ndarray:
+        """Whitening of a track's window (observations xy (n, 2) at clones cids): W_white (n, 2, 2) per
+        observation without a drift model, else the (2n, 2n) whitening of the white noise plus the drift's
+        random walk, counted back from the newest observation (the point is the one the track holds now: a new
+        SLAM feature's bearing walks on from there), in units of the pixel noise W (n, 2, 2)."""
+        o = self.options
+        if o.track_drift_sigma <= 0 and o.track_drift_per_motion <= 0:
+            return W_white
+        walk = cam_noise.drift_variance(xy, np.asarray(cids), o.track_drift_sigma, o.track_drift_per_motion)
+        return cam_noise.drift_whitening(W_white, W, walk / o.pixel_sigma ** 2)
 
     def _slam_init(self, j: int, obs, stack: upd.Stack) -> bool:
         """Make track j a SLAM feature from its window of observations (if it triangulates and passes the gate)."""
@@ -361,14 +392,22 @@ class EkfVio:
         r, Hx, cols, Hf, depth = upd.point_jacobians(st, cids, xy, p_f)
         if np.max(depth) > o.max_depth:
             return False
+        W = self._track_whitening(W, W, cids, xy)
         r2, H2, _ = upd.nullspace_project(*upd.whiten(W, r, Hx, Hf))
-        if upd.mahalanobis(st, r2, H2, cols) > self._chi2(len(r2)):
+        if upd.mahalanobis(st, r2, H2, cols, self._gate_noise) > self._chi2(len(r2)):
             self.health["rejected"] += 1
             return False
         r2, H2, cols2 = slam.slam_initialize(st, j, cids, xy, W, p_f, 1.0 / o.triangulation_depth_prior,
                                              o.triangulation_rho_sigma)
         stack.add(r2, H2, cols2)
         self._slam_miss[j] = 0
+        self._slam_xy[j] = xy[-1].copy()
         self._tracks.pop(j, None)
         self.health["slam_initialized"] += 1
         return True
+
+
+def _image_path(obs) -> float:
+    """Length of a track's path through the image over its observations [(clone, xy, W)] (normalised units)."""
+    xy = np.array([m for _, m, _ in obs])
+    return float(np.sum(np.linalg.norm(np.diff(xy, axis=0), axis=1)))

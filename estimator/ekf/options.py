@@ -5,7 +5,7 @@ compared on the same noise model.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -31,6 +31,10 @@ class InitialSigmas:
     prior: 0.01 m/s^2 leaves the world level to 1 mrad."""
     accel_bias: float = 0.1
     """[m/s^2] (the phone IMU's turn-on bias is 0.05)."""
+    accel_bias_along_gravity: float | None = None
+    """The accelerometer bias' sigma along the initial gravity direction, R_wb^T e3 [m/s^2] (None:
+    ``accel_bias``): a static start measures that component (the reading's magnitude over g), not the two
+    across it (a tilt)."""
     gyro_bias: float = 1e-2
     """[rad/s] (turn-on bias 5e-3)."""
     extrinsic_rotation: float = 0.02
@@ -76,6 +80,21 @@ class EkfOptions:
     slam_min_obs: int = 20
     """A track observed in this many clones (and still tracked) may become a SLAM feature [-]. At most
     ``max_clones``."""
+    track_drift_sigma: float = 0.0
+    """Random walk of a track's error per camera frame and coordinate, in normalised units (sigma_px / fx) [-]
+    (0, with ``track_drift_per_motion`` 0: white pixel noise only, the landmark camera). KLT tracks drift off
+    their point. The filter models the drift in both kinds of features: an MSCKF track's (or a new SLAM
+    feature's) window of observations gets the random walk's covariance, counted back from its newest
+    observation, and a SLAM feature's bearing (alpha, beta) walks by as much per frame. Without it a drifting
+    track reads as camera motion, frame after frame."""
+    track_drift_per_motion: float = 0.0
+    """The drift's part that grows with the track's image motion: variance track_drift_per_motion^2 per unit of
+    image path (normalised units) [sqrt of normalised units]. KLT drifts as its patch changes: on the rendered
+    camera the drift's variance grows about in proportion to the path, (0.05 px)^2 per pixel, that is
+    0.05 / sqrt(fx) = 3.3e-3 here, from 0.014 px per frame for still tracks to 0.14 px for fast ones."""
+    slam_max_image_path: float = float("inf")
+    """A track may become a SLAM feature only if its path through the image over its window is at most this
+    long (normalised units) [-] (inf: any)."""
     slam_per_frame: int = 5
     """Most SLAM features initialised in one frame [-] (spreads the cost)."""
     iekf_iterations: int = 1
@@ -87,6 +106,11 @@ class EkfOptions:
     sigma [-]."""
     chi2_quantile: float = 0.99
     """Chi-square gate: a feature whose normalised innovation exceeds this quantile of chi2(dof) is rejected."""
+    gate_pixel_sigma: float | None = None
+    """The chi-square gate's pixel noise in normalised units [-] (None: ``pixel_sigma``): the gate takes the
+    update's noise model (white and drift) scaled by (gate_pixel_sigma / pixel_sigma)^2. A pixel_sigma inflated
+    beyond the tracks' real noise (to down-weight what the noise model leaves out) would otherwise let every
+    bad track through."""
     slam_max_rejections: int = 3
     """A SLAM feature that fails the gate this many frames in a row is marginalised [-]."""
     min_depth: float = 0.15
@@ -126,6 +150,12 @@ class EkfOptions:
     prior: InitialSigmas = InitialSigmas()
     """Initial sigmas used by :meth:`EkfVio.initialize` when none are given."""
 
+    @classmethod
+    def for_images(cls, **changes) -> "EkfOptions":
+        """The options for KLT tracks on camera images (estimator/frontend.py; measured on the rendered 320 x 240
+        camera), ``changes`` applied on top: see :data:`IMAGE_TRACK_CHANGES`."""
+        return replace(cls(), **{**IMAGE_TRACK_CHANGES, **changes})
+
     def __post_init__(self) -> None:
         pos = ("gyro_noise_density", "accel_noise_density", "gyro_bias_walk", "accel_bias_walk", "pixel_sigma",
                "min_depth", "max_depth", "max_reprojection_sigmas", "max_imu_extrapolation_s", "gravity",
@@ -134,8 +164,10 @@ class EkfOptions:
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise EkfError(f"EkfOptions.{name} must be a finite number > 0, got {v!r}")
-        if not (np.isfinite(self.gravity_walk) and self.gravity_walk >= 0):
-            raise EkfError(f"EkfOptions.gravity_walk must be >= 0, got {self.gravity_walk!r}")
+        for name in ("gravity_walk", "track_drift_sigma", "track_drift_per_motion"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise EkfError(f"EkfOptions.{name} must be a finite number >= 0, got {v!r}")
         if self.max_clones < 2 or self.min_track_obs < 2 or self.min_track_obs > self.max_clones:
             raise EkfError(f"need max_clones >= 2 and 2 <= min_track_obs <= max_clones, got {self.max_clones}, "
                            f"{self.min_track_obs}")
@@ -143,7 +175,30 @@ class EkfOptions:
             raise EkfError(f"slam_min_obs must be in [2, max_clones], got {self.slam_min_obs}")
         if self.max_slam < 0 or self.max_msckf_features < 0 or self.slam_per_frame < 0:
             raise EkfError("max_slam, max_msckf_features and slam_per_frame must be >= 0")
+        if self.gate_pixel_sigma is not None and not (np.isfinite(self.gate_pixel_sigma)
+                                                      and self.gate_pixel_sigma > 0):
+            raise EkfError(f"EkfOptions.gate_pixel_sigma must be None or a finite number > 0, got "
+                           f"{self.gate_pixel_sigma!r}")
         if not 0.5 < self.chi2_quantile < 1.0:
             raise EkfError(f"chi2_quantile must be in (0.5, 1), got {self.chi2_quantile}")
         if self.min_depth >= self.max_depth:
             raise EkfError(f"min_depth {self.min_depth} must be below max_depth {self.max_depth}")
+
+
+IMAGE_TRACK_CHANGES: dict = {
+    "pixel_sigma": 2.0 / 228.5,
+    "track_drift_sigma": 0.02 / 228.5,
+    "track_drift_per_motion": 0.05 / 228.5 ** 0.5,
+}
+"""What :meth:`EkfOptions.for_images` changes from the landmark camera's defaults, and why. Measured on recorded
+rendered-camera figure-8 flights (320 x 240, fx 228.5 px) replayed through the EKF as phonepilot's EkfStateSource
+feeds it (offline replays, seeds 0-2 at 0.9 m/s and seed 0 at 0.5 m/s; ATE [mm] and position NEES):
+
+- ``track_drift_sigma`` 0.02 px per frame and ``track_drift_per_motion`` 0.05 px per sqrt(px) of image path: the
+  front end's KLT tracks drift off their point (variogram of their error against the true points: 0.07 px per
+  frame on average, growing with the track's image motion, 0.36 px after 20 frames). Without a drift model the
+  SLAM features, held for hundreds of frames, read the drift as motion (NEES 28 at 0.9 m/s). With it: 0.9 m/s
+  21 / 29 / 19 mm, NEES 2.9 / 2.8 / 1.7; 0.5 m/s 59 mm, NEES 5.0 (76 mm, NEES 6.2 with a constant 0.07 px drift).
+- ``pixel_sigma`` 2 px: the white part of the tracks' error, inflated for what the model leaves out (sub-pixel
+  interpolation bias, the patch's perspective change). 1 px: NEES 3.4-10 at about the same ATE; 1.5 px: 1.8-7.1.
+"""

@@ -77,11 +77,12 @@ def slam_jacobians(st: FilterState, fids: list[int], cid: int, xy: np.ndarray, W
     return r, H, np.concatenate(cols, axis=1), pc[:, 2]
 
 
-def mahalanobis_2(st: FilterState, r: np.ndarray, H: np.ndarray, cols: np.ndarray) -> np.ndarray:
-    """r_j^T (H_j P H_j^T + I)^-1 r_j (m,) of m two-row whitened measurements r (m, 2), H (m, 2, k), cols (m, k)."""
+def mahalanobis_2(st: FilterState, r: np.ndarray, H: np.ndarray, cols: np.ndarray, noise: float = 1.0) -> np.ndarray:
+    """r_j^T (H_j P H_j^T + noise I)^-1 r_j (m,) of m two-row whitened measurements r (m, 2), H (m, 2, k), cols
+    (m, k); noise [-] scales the rows' unit noise."""
     Pj = st.P[cols[:, :, None], cols[:, None, :]]  # (m, k, k)
     S = np.einsum("mik,mkl,mjl->mij", H, Pj, H)
-    a, b, d = S[:, 0, 0] + 1.0, S[:, 0, 1], S[:, 1, 1] + 1.0
+    a, b, d = S[:, 0, 0] + noise, S[:, 0, 1], S[:, 1, 1] + noise
     return (d * r[:, 0] ** 2 - 2.0 * b * r[:, 0] * r[:, 1] + a * r[:, 1] ** 2) / (a * d - b * b)
 
 

@@ -161,7 +161,10 @@ def point_jacobians(st: FilterState, cids: list[int], xy: np.ndarray, p_f: np.nd
 
 
 def whiten(W: np.ndarray, r: np.ndarray, *H: np.ndarray) -> tuple[np.ndarray, ...]:
-    """Apply per-observation whitening W (n, 2, 2) to stacked residuals r (2n,) and Jacobians H (2n, k)."""
+    """Apply per-observation whitening W (n, 2, 2), or a whole window's W (2n, 2n), to stacked residuals r (2n,)
+    and Jacobians H (2n, k)."""
+    if W.ndim == 2:
+        return (W @ r,) + tuple(W @ h for h in H)
     n = len(W)
     out = [np.einsum("nij,nj->ni", W, r.reshape(n, 2)).ravel()]
     out += [np.einsum("nij,njk->nik", W, h.reshape(n, 2, -1)).reshape(2 * n, -1) for h in H]
@@ -179,10 +182,11 @@ def nullspace_project(r: np.ndarray, H_x: np.ndarray, H_f: np.ndarray) -> tuple[
     return rq[3:], Hq[3:], (rq[:3], Hq[:3], Rf[:3])
 
 
-def mahalanobis(st: FilterState, r: np.ndarray, H: np.ndarray, cols: np.ndarray) -> float:
-    """r^T (H P H^T + I)^-1 r of whitened rows over the compact columns cols (repeats allowed)."""
+def mahalanobis(st: FilterState, r: np.ndarray, H: np.ndarray, cols: np.ndarray, noise: float = 1.0) -> float:
+    """r^T (H P H^T + noise I)^-1 r of whitened rows over the compact columns cols (repeats allowed); noise [-]
+    scales the rows' unit noise (a gate tighter or looser than the update's noise model)."""
     S = H @ st.P[np.ix_(cols, cols)] @ H.T
-    S[np.diag_indices_from(S)] += 1.0
+    S[np.diag_indices_from(S)] += noise
     try:
         return float(r @ np.linalg.solve(S, r))
     except np.linalg.LinAlgError:
