@@ -98,6 +98,13 @@ class Smoother:
             raise SmootherError(f"T_bc must be a finite 4x4 matrix, got shape {T_bc.shape}")
         if o.keyframe_every < 1 or o.window_s <= 0:
             raise SmootherError(f"keyframe_every must be >= 1 and window_s > 0, got {o.keyframe_every}, {o.window_s}")
+        if o.keyframe_flow < 0 or o.keyframe_min_every < 1 or o.window_keyframes < 0 or 0 < o.window_keyframes < 3:
+            raise SmootherError("keyframe_flow must be >= 0, keyframe_min_every >= 1 and window_keyframes 0 or >= 3, "
+                                f"got {o.keyframe_flow}, {o.keyframe_min_every}, {o.window_keyframes}")
+        # the smoother's clock: keys are stamped with time [s], or with the keyframe index (window by count)
+        self._lag = float(o.window_keyframes) - 0.5 if o.window_keyframes else o.window_s
+        self._kf_obs: dict[int, np.ndarray] = {}  # track id -> xy (2,) in the last keyframe (motion policy)
+        self._since_kf = 0  # frames since the last keyframe
         self.options = o
         self._body_P_cam = gtsam.Pose3(T_bc)
         self._calib = o.estimate_extrinsic or o.estimate_time_offset
@@ -133,7 +140,7 @@ class Smoother:
             if camera is not None and o.map_search else None
         self._frame_uv: np.ndarray | None = None  # the keyframe's pixels and image, for map references
         self._frame_image: np.ndarray | None = None
-        self._kf_t: dict[int, float] = {}  # keyframe index -> time, inside the window
+        self._kf_t: dict[int, float] = {}  # keyframe index -> its stamp (self._stamp), inside the window
         self._kf_pose: dict[int, gtsam.Pose3] = {}  # current estimates of the window's body poses
         self._i = -1  # newest keyframe index
         self._last: NavEstimate | None = None  # newest keyframe estimate (the last good state)
@@ -179,7 +186,8 @@ class Smoother:
 
     def _start(self, est: NavEstimate, sig: PriorSigmas, i: int) -> None:
         o = self.options
-        self._smoother = gtsam.IncrementalFixedLagSmoother(o.window_s, self._isam_params())
+        self._smoother = gtsam.IncrementalFixedLagSmoother(self._lag, self._isam_params())
+        s0 = self._stamp(est.t, i)
         pose = gtsam.Pose3(gtsam.Rot3(np.asarray(est.R_wb, float)), np.asarray(est.p_w, float))
         bias = gtsam.imuBias.ConstantBias(np.asarray(est.b_a, float), np.asarray(est.b_g, float))
         g = gtsam.NonlinearFactorGraph()
@@ -192,26 +200,28 @@ class Smoother:
         vals.insert(X(i), pose)
         vals.insert(V(i), np.asarray(est.v_w, float))
         vals.insert(B(i), bias)
-        stamps = {X(i): est.t, V(i): est.t, B(i): est.t}
+        stamps = {X(i): s0, V(i): s0, B(i): s0}
         if o.estimate_extrinsic:  # at the current estimate (the guess, or the last good one on a reset)
             g.add(gtsam.PriorFactorPose3(E_KEY, self._E_hat, gtsam.noiseModel.Diagonal.Sigmas(
                 np.r_[[o.extrinsic_prior_rotation] * 3, [o.extrinsic_prior_translation] * 3])))
             vals.insert(E_KEY, self._E_hat)
-            stamps[E_KEY] = est.t
+            stamps[E_KEY] = s0
         if o.estimate_time_offset:
             g.add(gtsam.PriorFactorVector(D_KEY, np.array([self._td_hat]),
                                           gtsam.noiseModel.Isotropic.Sigma(1, o.time_offset_prior)))
             vals.insert(D_KEY, np.array([self._td_hat]))
-            stamps[D_KEY] = est.t
+            stamps[D_KEY] = s0
         self._smoother.update(g, vals, stamps)
         if self.recorded is not None:
             self.recorded.add(g, vals, {X(i): est.t})
         self._tracks = {}
-        self._lm_t = {}  # landmark (track id) -> its newest timestamp in the smoother [s]
+        self._lm_t = {}  # landmark (track id) -> its newest stamp in the smoother (time [s] or keyframe index)
         self._lm_p = {}
         self._lm_meta = {}
         self.map.bound.clear()
-        self._kf_t = {i: float(est.t)}
+        self._kf_t = {i: s0}
+        self._kf_obs = {}
+        self._since_kf = 0
         self._kf_pose = {i: pose}
         self._kf_motion = {}
         self._i = i
@@ -254,8 +264,12 @@ class Smoother:
         self.t_frame = float(frame.t)
         self._n_frames += 1
         pim = self._preintegrate(self._last.t, frame.t)
-        if (self._n_frames - 1) % self.options.keyframe_every:
+        self._since_kf += 1
+        if not self._is_keyframe(ids, xy, pim):
             return self._predict(pim, frame.t)
+        self._since_kf = 0
+        if self.options.keyframe_flow > 0:
+            self._kf_obs = dict(zip(ids.tolist(), xy))
         desc = frame.descriptors if self.options.landmark_map else None
         self._frame_uv = np.asarray(frame.uv, float) if image is not None else None
         self._frame_image = image if self._searcher is not None else None
@@ -263,6 +277,39 @@ class Smoother:
             return self._keyframe(frame.t, ids, xy, pim, desc)
         finally:
             self._frame_uv = self._frame_image = None
+
+    def _stamp(self, t: float, i: int) -> float:
+        """The smoother's timestamp of keyframe i at time t [s]: t, or i with the window by count."""
+        return float(i) if self.options.window_keyframes else float(t)
+
+    def _is_keyframe(self, ids: np.ndarray, xy: np.ndarray, pim) -> bool:
+        """Whether this frame (self._since_kf frames after the last keyframe) is a keyframe: every
+        ``keyframe_every``-th frame, or with ``keyframe_flow`` once the image moved enough (:meth:`image_flow`)."""
+        o, n = self.options, self._since_kf
+        if o.keyframe_flow <= 0:
+            return (self._n_frames - 1) % o.keyframe_every == 0
+        if n >= o.keyframe_every:
+            return True
+        if n < o.keyframe_min_every:
+            return False
+        return self.image_flow(ids, xy, pim.deltaRij().matrix()) >= o.keyframe_flow
+
+    def image_flow(self, ids: np.ndarray, xy: np.ndarray, R_b0b1: np.ndarray) -> float:
+        """Median displacement (normalised units) of the tracks shared with the last keyframe after removing the
+        rotation R_b0b1 (3, 3) of the body from the last keyframe to now; inf with fewer than 5 shared tracks
+        (the view changed: a keyframe is due)."""
+        R_bc = self._E_hat.rotation().matrix()
+        R_c0c1 = R_bc.T @ R_b0b1 @ R_bc
+        rows = [(r, self._kf_obs[j]) for r, j in enumerate(ids.tolist()) if j in self._kf_obs]
+        if len(rows) < 5:
+            return math.inf
+        m1 = np.c_[xy[[r for r, _ in rows]], np.ones(len(rows))] @ R_c0c1.T  # rays of now in the keyframe camera
+        m0 = np.array([q for _, q in rows])
+        ok = m1[:, 2] > 1e-6
+        if not np.any(ok):
+            return math.inf
+        d = np.linalg.norm(m1[ok, :2] / m1[ok, 2:] - m0[ok], axis=1)
+        return float(np.median(d))
 
     def _preintegrate(self, t0: float, t1: float) -> gtsam.PreintegratedCombinedMeasurements:
         """Preintegrate the IMU over (t0, t1] from the last estimate's bias (the last sample is held past the
@@ -302,17 +349,18 @@ class Smoother:
         vals.insert(X(i), pose_pred)
         vals.insert(V(i), pred.v_w)
         vals.insert(B(i), gtsam.imuBias.ConstantBias(pred.b_a, pred.b_g))
-        stamps = {X(i): t, V(i): t, B(i): t}
+        s = self._stamp(t, i)
+        stamps = {X(i): s, V(i): s, B(i): s}
         # keyframes leaving the window: drop their track observations
-        t_old = t - o.window_s + 0.01  # a margin: never attach a factor to a key the smoother drops now
+        t_old = s - self._lag + 0.01  # a margin: never attach a factor to a key the smoother drops now
         for k in [k for k, tk in self._kf_t.items() if tk < t_old]:
             del self._kf_t[k]
             self._kf_pose.pop(k, None)
             self._kf_motion.pop(k, None)
-        self._kf_t[i] = t
+        self._kf_t[i] = s
         self._kf_pose[i] = pose_pred
         if self._calib:
-            self._calibration_factors(i, t, pred, g, vals, stamps)
+            self._calibration_factors(i, t, s, pred, g, vals, stamps)
         if self._frame_image is not None:
             ids, xy, desc = self._search_map(i, ids, xy, desc)
         used = self._vision_factors(i, ids, xy, desc, g, vals, stamps)
@@ -327,10 +375,10 @@ class Smoother:
         self._last = est
         h = self.health
         h["tracks_used"] = used
-        for j in [j for j, tl in self._lm_t.items() if tl < t - o.window_s]:  # marginalised by this update
+        for j in [j for j, tl in self._lm_t.items() if tl < s - self._lag]:  # marginalised by this update
             self._retire(j, t)
         h["map_points"] = len(self.map)
-        self._lm_t = {j: tl for j, tl in self._lm_t.items() if tl >= t - o.window_s}
+        self._lm_t = {j: tl for j, tl in self._lm_t.items() if tl >= s - self._lag}
         self._lm_p = {j: p for j, p in self._lm_p.items() if j in self._lm_t}
         h["landmarks_alive"] = len(self._lm_t)  # in the smoother, observed now or within the window
         h["keyframes"] += 1
@@ -532,20 +580,20 @@ class Smoother:
             g = s.gyro_b
         return g
 
-    def _calibration_factors(self, i: int, t: float, pred: NavEstimate, g, vals, stamps) -> None:
+    def _calibration_factors(self, i: int, t: float, s: float, pred: NavEstimate, g, vals, stamps) -> None:
         """Re-stamp E and D at t (the lag never marginalises them); with the time offset, keyframe i's camera
         pose W(i) and its tie to (X(i), t_d[, E]) from the bias-corrected gyro and the predicted body velocity."""
         o = self.options
         if o.estimate_extrinsic:
-            stamps[E_KEY] = t
+            stamps[E_KEY] = s
         if not o.estimate_time_offset:
             return
-        stamps[D_KEY] = t
+        stamps[D_KEY] = s
         w, v_b = self._gyro_at(t) - pred.b_g, pred.R_wb.T @ pred.v_w
         self._kf_motion[i] = (w, v_b)
         vals.insert(W(i), self._kf_pose[i].compose(camera_in_body(self._E_hat, w, v_b, self._td_hat)))
         g.add(tie_factor(W(i), X(i), D_KEY, E_KEY if o.estimate_extrinsic else None, self._body_P_cam, w, v_b))
-        stamps[W(i)] = t
+        stamps[W(i)] = s
 
     def _read_calibration(self, est: gtsam.Values) -> None:
         o = self.options

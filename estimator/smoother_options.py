@@ -47,6 +47,17 @@ class SmootherOptions:
     """Every k-th camera frame is a keyframe (k = 5: 6 Hz at 30 Hz); the others return the IMU prediction from
     the last keyframe. Measured (0.9 m/s figure-8, 3 s window, covariance on): k = 1 diverged, k = 2 took
     41 ms median per update, k = 4 17 ms, k = 5 12.6 ms (p99 32 ms) at the same accuracy (6-9 mm RMSE)."""
+    keyframe_flow: float = 0.0
+    """Motion keyframe policy (0: off, every ``keyframe_every``-th frame is a keyframe). On: a frame becomes a
+    keyframe once the median rotation-compensated displacement of the tracks it shares with the last keyframe
+    (normalised units; the rotation from the preintegrated gyro) reaches this, or when ``keyframe_every`` frames
+    have passed (the longest interval), but never sooner than ``keyframe_min_every`` frames [-]."""
+    keyframe_min_every: int = 1
+    """Shortest keyframe interval of the motion policy [frames]."""
+    window_keyframes: int = 0
+    """Window by count (0: by time, ``window_s``): the smoother holds at most this many keyframes (keys are
+    stamped with the keyframe index and the lag is this count), so the cost stays bounded when the motion
+    policy raises the keyframe rate."""
     gravity: float = 9.81
     """|g| [m/s^2]; world NED."""
     gyro_noise_density: float = 1.7e-4
