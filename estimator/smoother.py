@@ -78,7 +78,10 @@ class Recording:
 class Smoother:
     """Feed :meth:`add_imu` with every IMU sample and :meth:`add_frame` with every camera frame (after
     :meth:`initialize`). Estimates are NavEstimate at the frame times: keyframes carry the smoother's state
-    and its 9x9 covariance, the frames between keyframes the IMU prediction from the last keyframe (cov None).
+    and its 9x9 covariance (with ``covariance_every_s`` only some do), the frames between keyframes the IMU
+    prediction from the last keyframe (cov None). Keyframes: every ``keyframe_every``-th frame, or with
+    ``keyframe_flow`` when the rotation-compensated image motion since the last keyframe asks for one
+    (:meth:`image_flow`); the window is ``window_s`` seconds or ``window_keyframes`` keyframes.
 
     ``health`` (read it after each frame): tracks_used (landmark observations in the last keyframe),
     landmarks_alive (landmarks in the smoother observed within the window), resets (guarded-update restarts),
@@ -98,12 +101,15 @@ class Smoother:
             raise SmootherError(f"T_bc must be a finite 4x4 matrix, got shape {T_bc.shape}")
         if o.keyframe_every < 1 or o.window_s <= 0:
             raise SmootherError(f"keyframe_every must be >= 1 and window_s > 0, got {o.keyframe_every}, {o.window_s}")
+        if not o.covariance_every_s >= 0:
+            raise SmootherError(f"covariance_every_s must be >= 0, got {o.covariance_every_s}")
         if o.keyframe_flow < 0 or o.keyframe_min_every < 1 or o.window_keyframes < 0 or 0 < o.window_keyframes < 3:
             raise SmootherError("keyframe_flow must be >= 0, keyframe_min_every >= 1 and window_keyframes 0 or >= 3, "
                                 f"got {o.keyframe_flow}, {o.keyframe_min_every}, {o.window_keyframes}")
         # the smoother's clock: keys are stamped with time [s], or with the keyframe index (window by count)
         self._lag = float(o.window_keyframes) - 0.5 if o.window_keyframes else o.window_s
         self._kf_obs: dict[int, np.ndarray] = {}  # track id -> xy (2,) in the last keyframe (motion policy)
+        self._t_cov = -math.inf  # time of the last keyframe with a covariance [s]
         self._since_kf = 0  # frames since the last keyframe
         self.options = o
         self._body_P_cam = gtsam.Pose3(T_bc)
@@ -616,7 +622,11 @@ class Smoother:
                 self._lm_p[j] = est.atPoint3(L(j))
         pose, v, b = est.atPose3(X(i)), est.atVector(V(i)), est.atConstantBias(B(i))
         self._calib_sigma = (None, None)
-        cov = self._covariance(i, pose) if self.options.covariance else None  # (sets the calibration sigmas)
+        o = self.options
+        cov = None
+        if o.covariance and t >= self._t_cov + o.covariance_every_s - 1e-9:
+            cov = self._covariance(i, pose)  # (sets the calibration sigmas)
+            self._t_cov = float(t) if cov is not None else self._t_cov
         if self._calib:
             self._read_calibration(est)
         return NavEstimate(float(t), pose.rotation().matrix(), pose.translation(), np.asarray(v, float),

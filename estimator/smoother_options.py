@@ -51,13 +51,21 @@ class SmootherOptions:
     """Motion keyframe policy (0: off, every ``keyframe_every``-th frame is a keyframe). On: a frame becomes a
     keyframe once the median rotation-compensated displacement of the tracks it shares with the last keyframe
     (normalised units; the rotation from the preintegrated gyro) reaches this, or when ``keyframe_every`` frames
-    have passed (the longest interval), but never sooner than ``keyframe_min_every`` frames [-]."""
+    have passed (the longest interval), but never sooner than ``keyframe_min_every`` frames [-]. Off by default,
+    measured (open-loop landmark-camera replays of step, figure-8 0.5/0.9/1.8/2.3 m/s and ces, seeds 0-1, against
+    the EKF VIO on the same recordings; mean ATE ratio to the EKF, default 1.10): 6 px (6 / 228.5) with
+    ``window_keyframes`` 18 gives 0.91 (ATE 5.6/16.5/9.1/9.5/13.9/7.1 mm against 5.8/21.8/11.4/12.2/16.5/8.3,
+    position NEES 1.2-10.7, mean 3.9; 0.16-0.31 CPU s per flight s against 0.13-0.16, keyframe p99 46-74 ms);
+    4 px with ``keyframe_every`` 4, 24 keyframes and ``covariance_every_s`` 0.15 also 0.91; 3 px / at most 3
+    frames 1.07. None reaches the 0.7 the issue asked for: the error is mostly a slowly varying offset
+    (std 2-7 mm around means of up to 11 mm per axis) that more keyframes barely move."""
     keyframe_min_every: int = 1
     """Shortest keyframe interval of the motion policy [frames]."""
     window_keyframes: int = 0
     """Window by count (0: by time, ``window_s``): the smoother holds at most this many keyframes (keys are
     stamped with the keyframe index and the lag is this count), so the cost stays bounded when the motion
-    policy raises the keyframe rate."""
+    policy raises the keyframe rate. Measured with the 4 px motion policy: 24 and 36 keyframes give the same
+    accuracy (mean ATE ratio to the EKF 0.91, 0.89) but 36 doubles the keyframe p99 (60-75 -> 82-124 ms)."""
     gravity: float = 9.81
     """|g| [m/s^2]; world NED."""
     gyro_noise_density: float = 1.7e-4
@@ -161,6 +169,13 @@ class SmootherOptions:
     """iSAM2 relinearisation threshold."""
     covariance: bool = True
     """Compute the 9x9 marginal covariance of each keyframe estimate."""
+    covariance_every_s: float = 0.0
+    """With ``covariance``: compute it only at keyframes at least this long after the last one that has it [s]
+    (the others carry cov None); 0: at every keyframe. The marginal (jointMarginalCovariance of X, V) costs more
+    than the iSAM2 update: 30 against 20 ms median per keyframe at 0.9 m/s, and the marginal of X alone costs
+    the same (the fixed-lag smoother's ordering does not put the newest keys at the root), so spacing the
+    covariances is what makes a higher keyframe rate affordable (0.15 s: 0.20-0.30 CPU s per flight s with a
+    4 px motion policy)."""
     record_graph: bool = False
     """Keep every factor and initial value ever added (``Smoother.recorded``) and the newest estimate of every
     key, for the batch reference (estimator/batch.py) on the identical graph. Memory grows with the run."""
