@@ -30,7 +30,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
@@ -42,6 +42,9 @@ from bridge.params import ParamSpec, ParamTable, ParamService, ParamType
 from bridge.vehicle_api import (MAV_CMD_PHONEPILOT_EXPERIMENT, CommandResult, Experiment, StatusQueue,
                                 Vehicle, VehicleTelemetry, denied)
 from control.so3 import euler_zyx, quat_to_rot
+
+if TYPE_CHECKING:
+    from bridge.signing import MessageSigner
 
 FORCE_DISARM_MAGIC = 21196
 
@@ -116,10 +119,12 @@ class GcsServer:
     ``bad_packets``."""
 
     def __init__(self, vehicle: Vehicle, transport: Transport, options: GcsOptions = GcsOptions(),
-                 params: ParamTable | None = None, status: StatusQueue | None = None):
+                 params: ParamTable | None = None, status: StatusQueue | None = None,
+                 signing: "MessageSigner | None" = None):
+        """signing: a bridge.signing.MessageSigner to sign and check this link (None: unsigned)."""
         self.vehicle = vehicle
         self.options = options
-        self.ep = MavEndpoint(transport, options.system_id, options.component_id)
+        self.ep = MavEndpoint(transport, options.system_id, options.component_id, signing=signing)
         self.mav = self.ep.mav
         self.status = status if status is not None else StatusQueue()
         self.params = params if params is not None else default_params()
