@@ -79,6 +79,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     d = sub.add_parser("design", help="design the controller gains with CasADi and print the spec they meet")
     d.add_argument("--write", action="store_true", help="write the result to control/default_gains.json")
+
+    from phonepilot.sim_cli import add_sim_parser
+    add_sim_parser(sub)
     return p
 
 
@@ -132,6 +135,9 @@ def main(argv: list[str] | None = None) -> int:
             from evaluation.report import write_report
             print(write_report(args.run_dir))
             return 0
+        if args.command == "sim":
+            from phonepilot.sim_cli import main_sim
+            return main_sim(args)
         if args.command == "design":
             from control.design import design_gains, print_design, write_default_gains
             result = design_gains()

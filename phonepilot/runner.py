@@ -23,7 +23,9 @@ from phonepilot.failsafe import hold_and_land
 from phonepilot.phone import Phone, StateEstimate
 from phonepilot.seeds import sensor_rng
 from sim.autopilot import Autopilot, AutopilotOptions
+from sim.crash_check import CrashCheck
 from sim.imu import ImuModel, ImuOptions
+from sim.phone_imu_sampler import PhoneImuSampler
 from sim.vehicle import FRAME_HALF_HEIGHT, Vehicle, close_physics_client, new_physics_client
 from sim.vicon import Vicon, ViconOptions
 
@@ -150,8 +152,9 @@ class LockstepFlight:
         next_frame, frame_idx, n_frames = 0.0, 0, 0
         state = veh.state
         # Each IMU sample integrates the acceleration over its own interval: keep v at its previous sample.
-        v_ap, v_phone, R_phone = state.v_w, state.v_w, state.R_wb
-        self._v_before_contact = 0.0
+        v_ap = state.v_w
+        phone_imu = PhoneImuSampler(self.phone_imu, ctrl_every * dt, state.v_w, state.R_wb)
+        self._crash = CrashCheck(veh, self.room)
         for k in range(n_steps):
             t = k * dt
             if cam is not None:
@@ -167,14 +170,8 @@ class LockstepFlight:
                         if self.state_source is not None:
                             self.state_source.on_frame(frame)
             if k % ctrl_every == 0:
-                # the phone IMU's sample: mean acceleration and mean rate (the rotation increment) over
-                # its interval, as a preintegrating consumer expects
-                T_imu = ctrl_every * dt
-                a_phone = (state.v_w - v_phone) / T_imu
-                w_phone = so3.log(R_phone.T @ state.R_wb) / T_imu if k else state.omega_b
-                R_mid = R_phone @ so3.exp(0.5 * T_imu * w_phone)  # the body frame in mid-interval
-                v_phone, R_phone = state.v_w, state.R_wb
-                imu = self.phone_imu.measure(t, R_mid.T @ (a_phone - GRAVITY_W), w_phone)
+                # the phone IMU's sample: mean acceleration and mean rate over its interval
+                imu = phone_imu.sample(t, state)
                 if self.state_source is None:
                     est = StateEstimate(t, state.p_w, state.v_w, state.R_wb, state.a_w)
                 else:
@@ -210,25 +207,8 @@ class LockstepFlight:
                    imu_b_g=self.phone_imu.b_g.copy(), p_est=est.p_w, v_est=est.v_w, R_est=est.R_wb)
 
     def _crash_check(self, s) -> tuple[bool, str]:
-        """Called every 20 ms on a fresh state. A touch-down counts as a crash when the vertical speed 20 ms
-        before the first contact exceeded 1.5 m/s (at contact pybullet has already stopped the body)."""
-        if not np.all(np.isfinite(s.p_w)):
-            return True, "non-finite state"
-        if self.room is not None and not self.room.contains(s.p_w, 0.0):
-            return True, f"left the room at p_w = {np.round(s.p_w, 2).tolist()}"
-        if s.p_w[2] > 0.5:
-            return True, "fell through the floor"
-        touching = self.vehicle.touching()
-        for normal_w in touching:
-            if abs(normal_w[2]) < 0.7:
-                return True, f"hit a wall or obstacle at p_w = {np.round(s.p_w, 2).tolist()}"
-            if self._v_before_contact > 1.5:
-                return True, f"hit the floor at {self._v_before_contact:.1f} m/s"
-            if s.R_wb[2, 2] < 0.5:
-                return True, "tipped over on the floor"
-        if not touching:
-            self._v_before_contact = float(s.v_w[2])
-        return False, ""
+        """Called every 20 ms on a fresh state (sim/crash_check.py)."""
+        return self._crash.check(s)
 
     def _close_camera(self) -> None:
         if self.camera is not None:

@@ -51,13 +51,15 @@ class AttitudeEstimator:
         self._history: deque = deque(maxlen=max(2, int(options.history_s / dt) + 1))
         self._n = 0
 
-    def propagate(self, t: float, gyro_b: np.ndarray, accel_b: np.ndarray) -> np.ndarray:
+    def propagate(self, t: float, gyro_b: np.ndarray, accel_b: np.ndarray, use_accel: bool = True) -> np.ndarray:
         """Advance the estimate from t to t + dt [s] with the IMU sample taken at t; returns the bias-corrected
-        body rate (3,) [rad/s]."""
+        body rate (3,) [rad/s]. use_accel False: no gravity correction even without external poses (in flight a
+        rotor-thrust vehicle's specific force points along its own b3 whatever its tilt: the correction would
+        only feed the accelerometer's bias and misalignment into the attitude and the gyro bias)."""
         o = self.options
         self.t = t
         R = self.R_wb
-        if t - self.t_external > o.external_timeout_s:
+        if use_accel and t - self.t_external > o.external_timeout_s:
             n = math.sqrt(accel_b @ accel_b)
             if 0.5 * 9.81 < n < 1.5 * 9.81:
                 # At rest the specific force is -g R^T e3: its negative is world "down" seen in the body.

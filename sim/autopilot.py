@@ -1,10 +1,20 @@
 """The simulated autopilot board: a MAVLink endpoint, an attitude estimator and the attitude loop of eq. (3)
 on its own IMU, the saturating mixer of eq. (2), and motor-lag compensation. It is firmware, so it may use
-control/ (the moment law and the mixer)."""
+control/ (the moment law and the mixer).
+
+Setpoints (SET_ATTITUDE_TARGET, bridge/attitude_link.py): attitude + body-rate feed-forward + thrust, or body
+rates + thrust (type_mask ATTITUDE_IGNORE: the rate loop alone). Failsafe: armed and no setpoint for
+setpoint_timeout_s -> level attitude, a controlled descent on the autopilot's own vertical-speed estimate, and
+disarm once landed (sim/failsafe_land.py). ``events`` collects status texts (failsafe start, landed) for a
+telemetry layer to send; ``on_message(msg)``, if set, sees every received message that is not a setpoint or a
+pose (commands, for instance).
+"""
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 
@@ -16,6 +26,7 @@ from control.mixer import Mixer
 from control.params import QuadrotorParams
 from control.se3 import AttitudeController, AttitudeGains
 from sim.attitude_estimator import AttitudeEstimator, AttitudeEstimatorOptions
+from sim.failsafe_land import FailsafeLander, FailsafeLandOptions, VerticalEstimator
 from sim.imu import ImuModel, ImuOptions
 
 
@@ -29,6 +40,8 @@ class AutopilotOptions:
     """The attitude estimator (gyro + the phone's ATT_POS_MOCAP, or gravity without it)."""
     setpoint_timeout_s: float = 0.5
     """No setpoint received for this long while armed -> failsafe: level attitude, slow descent [s]."""
+    failsafe_land: FailsafeLandOptions = field(default_factory=FailsafeLandOptions)
+    """The failsafe's descent and landed detection (sim/failsafe_land.py)."""
     motor_lag_compensation: bool = True
     """Invert the motors' first-order lag on the commanded forces."""
     compensated_time_constant: float = 0.006
@@ -72,6 +85,16 @@ class Autopilot:
         tau_m = params.motor_time_constant
         self._beta = 1.0 - math.exp(-self.dt / tau_m) if tau_m > 0 else 1.0
         self._beta_target = 1.0 - math.exp(-self.dt / max(options.compensated_time_constant, 1e-6))
+        self.vertical = VerticalEstimator(options.failsafe_land, self.dt)
+        self.lander = FailsafeLander(options.failsafe_land, params.mass)
+        self.last_imu = None
+        """The last sample of the autopilot's own IMU (sim.imu.ImuSample), None before the first step."""
+        self.omega_est = np.zeros(3)
+        """The bias-corrected body rate of the last step [rad/s]."""
+        self.events: deque[str] = deque(maxlen=32)
+        """Status texts (failsafe started, landed and disarmed), oldest first, for telemetry to drain."""
+        self.on_message: Callable | None = None
+        """Called with each received message that is not a setpoint or pose (None: ignored)."""
 
     @property
     def R_est(self) -> np.ndarray:
@@ -86,6 +109,9 @@ class Autopilot:
                 self._accept_setpoint(item)
             elif isinstance(item, ExternalPose):
                 self.estimator.fuse_external(item.t, so3.quat_to_rot(item.q_wxyz), self.t)
+                self.vertical.fuse_position(self.t, float(item.p_w[2]))
+            elif self.on_message is not None:
+                self.on_message(msg)
 
     def _accept_setpoint(self, item: AttitudeSetpoint) -> None:
         o = self.options
@@ -98,7 +124,7 @@ class Autopilot:
             self.omega_dot_c = np.zeros(3)
         self.setpoint = item
         self.t_setpoint_rx = self.t
-        self._R_c = so3.quat_to_rot(item.q_wxyz)
+        self._R_c = so3.quat_to_rot(item.q_wxyz) if item.use_attitude else np.eye(3)
         if item.thrust_norm > 0.0:
             self.armed = True
             self._t_zero_thrust = None
@@ -114,21 +140,38 @@ class Autopilot:
         self.t = t
         self._receive()
         imu = self.imu.measure(t, specific_force_b, omega_b_true)
-        omega = self.estimator.propagate(t, imu.gyro_b, imu.accel_b)
+        # gravity from the accelerometer only while the motors are off (at rest on the pad)
+        omega = self.estimator.propagate(t, imu.gyro_b, imu.accel_b, use_accel=not self.armed)
+        self.last_imu, self.omega_est = imu, omega
         sp = self.setpoint
+        self.vertical.propagate(t, self.R_est, imu.accel_b, self.armed and sp is not None, self.failsafe)
         if not self.armed or sp is None:
             self._f_model = [0.0] * 4
             return [0.0] * 4
         age = t - self.t_setpoint_rx
         if age > self.options.setpoint_timeout_s:
-            self.failsafe = True
+            if not self.failsafe:
+                self.failsafe = True
+                self.lander.start(t)
+                self.events.append(f"failsafe: no setpoint for {age:.2f} s, landing")
+            if self.lander.landed(t, self.vertical.vz):
+                self.armed = self.failsafe = False
+                self.lander.stop()
+                self.events.append("failsafe: landed, disarmed")
+                self._f_model = [0.0] * 4
+                return [0.0] * 4
             yaw = so3.euler_zyx(self.R_est)[2]
             R_c, omega_c, domega_c = so3.from_euler_zyx(0.0, 0.0, yaw), np.zeros(3), np.zeros(3)
-            thrust = 0.85 * self.params.weight
+            thrust = self.lander.thrust(self.vertical.vz, self.R_est)
         else:
+            if self.failsafe:
+                self.lander.stop()
+                self.events.append("failsafe: setpoints back, offboard control resumed")
             self.failsafe = False
             R_c, omega_c, domega_c = self._R_c, sp.omega_c, self.omega_dot_c
-            if self.options.propagate_setpoint and age > 0.0:
+            if not sp.use_attitude:  # body rates only: the rate loop, no attitude error
+                R_c = self.R_est
+            elif self.options.propagate_setpoint and age > 0.0:
                 h = min(age, self.options.propagation_horizon_s)
                 R_c = R_c @ so3.exp((omega_c + 0.5 * domega_c * h) * h)
                 omega_c = omega_c + domega_c * h
