@@ -52,8 +52,10 @@ from evaluation.trajectory import PoseTrajectory, interpolate, rots_to_quats, wr
 from phonepilot.run_folder import check_can_create, default_out, staged_folder
 
 SCHEMA_VERSION = 1
-PIXEL_SIGMA_PX = 0.5
-"""Feature noise per image coordinate [px] (the smoother's default, 0.5 px at fx = 228.5)."""
+PIXEL_SIGMA_PX = 3.0
+"""Feature noise per image coordinate [px] (KLT tracks on images: phonepilot/estimators.py
+SMOOTHER_IMAGE_CHANGES, 3 px at fx = 228.5; its huber_k and gate_sigmas are taken too, so the offline estimate
+of an exported flight is the in-flight one)."""
 KEYFRAME_RATE_HZ = 6.0
 """Keyframe rate aimed at (keyframe_every = round(camera rate / this))."""
 ESTIMATE_FILES = ("estimate.tum", "estimate_200hz.tum", "metrics.json", "config.json")
@@ -135,8 +137,9 @@ def camera_intrinsics(ds: EurocDataset) -> CameraIntrinsics:
 
 def smoother_options(ds: EurocDataset) -> SmootherOptions:
     """The smoother's options for a dataset: its IMU noise, its camera extrinsic, rate and focal length."""
+    from phonepilot.estimators import smoother_options_for_images  # heavy (GTSAM, OpenCV): only when running
     T_bc = np.linalg.inv(ds.imu_calib.T_bi) @ ds.cam.T_bc  # camera in the IMU frame (the estimator's body)
-    return replace(SmootherOptions(), T_bc=T_bc,
+    return replace(smoother_options_for_images(), T_bc=T_bc,
                    gyro_noise_density=ds.imu_calib.gyro_noise_density,
                    accel_noise_density=ds.imu_calib.accel_noise_density,
                    gyro_bias_walk=max(ds.imu_calib.gyro_random_walk, 1e-6),  # >= 1e-6: see SmootherOptions

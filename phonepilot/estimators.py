@@ -180,15 +180,43 @@ class VioStateSource:
         self._update(ff, gray)
 
 
+SMOOTHER_IMAGE_CHANGES: dict = {"pixel_sigma": 3.0 / 228.5, "huber_k": 1.0, "gate_sigmas": 2.0}
+"""What :func:`smoother_options_for_images` changes from SmootherOptions() for KLT tracks on rendered images, and
+why. Measured on recorded rendered flights (truth-controlled, seed 0: figure-8 at 0.5, 0.9, 1.8, 2.3 m/s and the
+step; seeds 1-2 at 0.9 m/s) replayed through this class as a rendered flight feeds it (images, map search on);
+ATE [mm] / position NEES, SmootherOptions() -> these: 0.9 m/s 14.6 / 9.9 -> 14.1 / 1.2, 22.9 / 25 -> 19.1 / 4.9,
+11.2 / 13 -> 16.6 / 4.4; 0.5 m/s 50.9 / 83 -> 30.3 / 4.9; 1.8 m/s 12.4 / 12.5 -> 15.1 / 1.9; 2.3 m/s
+17.6 / 24 -> 19.1 / 2.3; step 21.5 / 14.5 -> 16.7 / 1.9 (mean ATE 21.6 -> 18.7 mm).
+
+- ``pixel_sigma`` 3 px: the front end's tracks drift off their points (a random walk of ~0.07 px per frame,
+  growing with image motion: estimator/ekf/options.py IMAGE_TRACK_CHANGES) and the smoother cannot model a
+  per-track walk, so the white sigma takes it. 1 / 1.5 / 2 / 4 px: max NEES over the four slow flights
+  27 / 16 / 11 / 3.9. A sigma growing with the frames since the landmark's first observation (0.07 px per
+  sqrt(frame)) on top changed nothing measurable.
+- ``gate_sigmas`` 2 (a 6 px gate): the gate is in sigmas; at 3 px and 6 sigmas (18 px) it lets the slipping
+  tracks through, which at 1.8 / 2.3 m/s costs 24.5 / 27.4 mm ATE (gate 1 sigma: 15.4 / 18.0 mm).
+- ``huber_k`` 1.0: 0.5-2 mm better ATE than 1.5 at 3 px, NEES the same."""
+
+
+def smoother_options_for_images(**changes) -> SmootherOptions:
+    """SmootherOptions for KLT tracks on rendered camera images (estimator/frontend.py, the 320 x 240 camera),
+    ``changes`` applied on top: see :data:`SMOOTHER_IMAGE_CHANGES`."""
+    return replace(SmootherOptions(), **{**SMOOTHER_IMAGE_CHANGES, **changes})
+
+
 class SmootherStateSource(VioStateSource):
     """The GTSAM fixed-lag smoother at the keyframes, carried to every IMU sample by the preintegration front
     (see :class:`VioStateSource` for the start on the pad and the frames)."""
 
-    def __init__(self, initial: NavEstimate, camera_model, options: SmootherOptions = SmootherOptions(),
+    def __init__(self, initial: NavEstimate, camera_model, options: SmootherOptions | None = None,
                  start_time: float = 0.0, images: bool = False, frontend_options: FrontendOptions | None = None,
                  failsafe: FailsafeOptions = FailsafeOptions(), imu_calibration: ImuCalibration | None = None):
         """options: the smoother's (its T_bc is the camera's rotation when camera_model is a
-        CameraIntrinsics); the rest as :class:`VioStateSource`."""
+        CameraIntrinsics; default :func:`smoother_options_for_images` with images, else SmootherOptions():
+        KLT tracks on rendered images drift, the landmark camera's points do not); the rest as
+        :class:`VioStateSource`."""
+        if options is None:
+            options = smoother_options_for_images() if images else SmootherOptions()
         super().__init__(initial, camera_model, options.T_bc, start_time, images, frontend_options, failsafe,
                          imu_calibration)
         self.smoother = Smoother(options, camera=self.intrinsics if images else None)

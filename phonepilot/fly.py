@@ -86,9 +86,10 @@ def run_flight(config: FlightConfig, progress: Callable[[float, float], None] | 
     state_source = None
     if config.estimator == "smoother":
         from estimator.smoother import SmootherOptions
-        from phonepilot.estimators import SmootherStateSource
-        state_source = partial(SmootherStateSource, camera_model=model,
-                               options=SmootherOptions(record_graph=record_graph),
+        from phonepilot.estimators import SmootherStateSource, smoother_options_for_images
+        options = (smoother_options_for_images if config.camera == "render" else SmootherOptions)(
+            record_graph=record_graph)
+        state_source = partial(SmootherStateSource, camera_model=model, options=options,
                                start_time=mission.phase_window("takeoff")[0], images=config.camera == "render",
                                imu_calibration=imu_calibration_of(config))
     elif config.estimator == "ekf":

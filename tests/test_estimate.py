@@ -300,7 +300,7 @@ def test_command_line_error_is_one_line_without_traceback(tmp_path):
 # ---- the dataset's calibration -> the estimator's options --------------------------------------------------
 def test_options_and_frames_come_from_the_calibration(tmp_path):
     """EuRoC's own calibration (a 20 Hz camera, here 40 x 30 px): T_bc is cam0's T_BS relative to imu0's, noise from
-    imu0/sensor.yaml, 0.5 px feature noise, 6 Hz keyframes; an IMU off the body origin moves the ground truth."""
+    imu0/sensor.yaml, the KLT tracks' 3 px feature noise (scaled to the dataset's fx), 6 Hz keyframes; an IMU off the body origin moves the ground truth."""
     from estimator.datasets import load_euroc
     from phonepilot.estimate import camera_intrinsics, imu_groundtruth, smoother_options
     from test_datasets import make_euroc
@@ -309,7 +309,8 @@ def test_options_and_frames_come_from_the_calibration(tmp_path):
     ds = load_euroc(root)
     o = smoother_options(ds)
     np.testing.assert_allclose(o.T_bc, ds.cam.T_bc)  # imu0 T_BS is the identity
-    assert o.keyframe_every == 3 and o.pixel_sigma == pytest.approx(0.5 / ds.cam.fx)
+    assert o.keyframe_every == 3 and o.pixel_sigma == pytest.approx(3.0 / ds.cam.fx)
+    assert o.huber_k == 1.0 and o.gate_sigmas == 2.0  # the in-flight image options
     assert o.gyro_noise_density == ds.imu_calib.gyro_noise_density
     assert o.accel_bias_walk == ds.imu_calib.accel_random_walk
     k = camera_intrinsics(ds)
