@@ -82,6 +82,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     from phonepilot.sim_cli import add_sim_parser
     add_sim_parser(sub)
+    from phonepilot.onboard.cli import add_onboard_parser
+    from phonepilot.stack import add_stack_parser
+    add_onboard_parser(sub)
+    add_stack_parser(sub)
     return p
 
 
@@ -138,6 +142,12 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "sim":
             from phonepilot.sim_cli import main_sim
             return main_sim(args)
+        if args.command == "onboard":
+            from phonepilot.onboard.app import main_onboard
+            return main_onboard(args)
+        if args.command == "stack":
+            from phonepilot.stack import main_stack
+            return main_stack(args)
         if args.command == "design":
             from control.design import design_gains, print_design, write_default_gains
             result = design_gains()

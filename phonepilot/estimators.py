@@ -86,6 +86,17 @@ class VioStateSource:
         self.timing: dict[str, list[float]] = {"frontend_ms": [], "backend_keyframe_ms": [],
                                                "backend_frame_ms": [], "front_us": []}
 
+    @property
+    def initial_estimate(self) -> NavEstimate:
+        """The start state: the given one, then (once started) the static start's attitude and biases."""
+        return self._initial
+
+    def forget_static_samples(self, keep: int) -> None:
+        """Once over 2 ``keep``, keep only the newest ``keep`` pad samples gathered before the take-off (a long wait
+        on the pad would otherwise grow them without bound; the static start averages the newest)."""
+        if len(self._static) > 2 * keep:
+            del self._static[:-keep]
+
     # ------------------------------------------------------------------ what a pipeline provides
     @property
     def started(self) -> bool:

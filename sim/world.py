@@ -228,6 +228,14 @@ def _ces_stripes() -> _Spec:
 _BUILDERS = {"grasp_lab": _grasp_lab, "ces_stage": _ces_stage, "ces_stripes": _ces_stripes}
 
 
+def flight_box(name: str) -> tuple[np.ndarray, np.ndarray]:
+    """The room's flight box (min_w (3,), max_w (3,)) NED [m], without building the room (a geofence)."""
+    if name not in _BUILDERS:
+        raise RoomError(f"unknown room {name!r}; valid rooms: {', '.join(ROOMS)}")
+    spec = _BUILDERS[name]()
+    return spec.flight_lo.copy(), spec.flight_hi.copy()
+
+
 def _sample_landmarks(surfaces: list[Surface], rng: np.random.Generator,
                       inset: float = 0.02) -> tuple[np.ndarray, np.ndarray]:
     """Uniform points on each surface (``landmarks`` per surface, ``inset`` [m] from its edges) and normals."""

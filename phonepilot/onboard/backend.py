@@ -1,0 +1,235 @@
+"""The VIO backend in its own process: the estimator (front end + smoother, or the EKF VIO) fed the phone IMU and
+the camera frames over a pipe, its keyframe estimates sent back over the same pipe.
+
+GTSAM and OpenCV hold the GIL for milliseconds, which the 200 Hz control loop cannot afford; a process keeps
+them off it. The child runs the lockstep flights' own state source (phonepilot/estimators.py, unchanged) with
+its take-off time unknown (``start_time`` infinite) until the app sends it: until then every IMU sample is a
+static one on the pad. The main process propagates with its own preintegration front (estimator/front.py),
+re-anchored at every estimate that comes back.
+
+Pipe messages (plain ``multiprocessing`` pipes, written by the calling thread: no Queue feeder threads):
+  parent -> child: ("imu", [(t, accel_b, gyro_b), ...]) raw samples (the source applies the IMU calibration); ("frame", record) a sim/sensor_link.py FeatureRecord or ImageRecord; ("start", t) the take-off
+  time [s]; ("failsafe", FailsafeOptions); ("stats",); None to stop.
+  child -> parent: ("ready",); ("anchor", NavEstimate) the static start, then each keyframe estimate;
+  ("diverged", reason); ("frame_done", frame_index, ms); ("stats", dict); ("error", traceback text).
+"""
+from __future__ import annotations
+
+import math
+import multiprocessing as mp
+import signal
+import time
+import traceback
+from dataclasses import dataclass
+
+import numpy as np
+
+from phonepilot.failsafe import FailsafeOptions
+
+ESTIMATORS = ("smoother", "ekf")
+KEEP = 2000  # timing entries / static samples kept in the child (its lists would grow without bound)
+
+
+class BackendError(RuntimeError):
+    """The backend process failed to start or died."""
+
+
+@dataclass(frozen=True)
+class BackendConfig:
+    """estimator: smoother or ekf; camera_model: sim.camera.CameraModel; images: rendered frames (else landmark
+    tracks); initial: estimator.types.NavEstimate on the pad (t ignored); imu_calibration: ImuCalibration or
+    None; failsafe: the divergence thresholds."""
+
+    estimator: str
+    camera_model: object
+    images: bool
+    initial: object
+    imu_calibration: object = None
+    failsafe: FailsafeOptions = FailsafeOptions()
+
+
+def _make_source(c: BackendConfig):
+    from phonepilot.estimators import EkfStateSource, SmootherStateSource
+    cls = SmootherStateSource if c.estimator == "smoother" else EkfStateSource
+    return cls(c.initial, c.camera_model, start_time=math.inf, images=c.images, failsafe=c.failsafe,
+               imu_calibration=c.imu_calibration)
+
+
+def _trim(src) -> None:
+    for v in src.timing.values():
+        if len(v) > 2 * KEEP:
+            del v[:-KEEP]
+    if len(src.vio_estimates) > 2 * KEEP:
+        del src.vio_estimates[:-KEEP]
+    src.forget_static_samples(KEEP)  # the pad's samples before the take-off: the latest suffice
+
+
+def _child_main(conn, config: BackendConfig) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the group: the parent stops us
+    try:
+        from estimator.types import ImuSample
+        src = _make_source(config)
+        conn.send(("ready",))
+    except Exception:  # noqa: BLE001
+        conn.send(("error", traceback.format_exc()))
+        return
+    parent = mp.parent_process()
+    announced, diverged, n_est = False, None, 0
+    frames = 0
+    frame_ms: list[float] = []
+    try:
+        while True:
+            if not conn.poll(1.0):
+                if parent is not None and not parent.is_alive():
+                    return
+                continue
+            msg = conn.recv()
+            if msg is None:
+                return
+            kind = msg[0]
+            if kind == "imu":
+                for t, a, g in msg[1]:
+                    src.on_imu(ImuSample(t, np.asarray(a, float), np.asarray(g, float)))
+                if not announced and src.started:
+                    announced = True
+                    conn.send(("anchor", src.initial_estimate))  # the static start: attitude and biases from the pad
+                if diverged is None and src.diverged:
+                    diverged = src.diverged
+                    conn.send(("diverged", diverged))
+            elif kind == "frame":
+                t0 = time.perf_counter()
+                rec = msg[1]
+                before = len(src.vio_estimates)
+                src.on_frame(rec)
+                ms = 1e3 * (time.perf_counter() - t0)
+                frames += 1
+                frame_ms.append(ms)
+                if len(src.vio_estimates) > before:  # a keyframe estimate: the parent re-anchors on it
+                    n_est += 1
+                    conn.send(("anchor", src.vio_estimates[-1]))
+                conn.send(("frame_done", int(rec.frame_index), ms))
+                _trim(src)
+                if len(frame_ms) > 2 * KEEP:
+                    del frame_ms[:-KEEP]
+            elif kind == "start":
+                src.start_time = float(msg[1])
+            elif kind == "failsafe":
+                src.failsafe_options = msg[1]
+                if src.monitor is not None:
+                    src.monitor.options = msg[1]
+            elif kind == "stats":
+                health = getattr(getattr(src, "smoother", None), "health", None) or \
+                    getattr(getattr(src, "ekf", None), "health", {})
+                conn.send(("stats", {"frames": frames, "keyframes": n_est, "started": bool(src.started),
+                                     "frame_ms_median": float(np.median(frame_ms)) if frame_ms else None,
+                                     "frame_ms_p99": float(np.percentile(frame_ms, 99)) if frame_ms else None,
+                                     "cpu_s": time.process_time(),
+                                     "health": {k: v for k, v in dict(health).items()
+                                                if isinstance(v, (int, float, str, bool))}}))
+    except (EOFError, OSError, BrokenPipeError):
+        return
+    except Exception:  # noqa: BLE001 - report to the parent: it treats it as a divergence
+        try:
+            conn.send(("error", traceback.format_exc()))
+        except Exception:  # noqa: BLE001
+            pass
+
+
+class VioBackend:
+    """The parent's handle on the backend process. Non-blocking except :meth:`__init__` (waits for "ready")
+    and :meth:`close`. ``max_frames_in_flight``: frames sent and not yet processed beyond this are dropped
+    (counted in ``frames_dropped``), so that the pipe never fills and blocks the loop; IMU samples are never
+    dropped."""
+
+    def __init__(self, config: BackendConfig, max_frames_in_flight: int = 2, start_timeout_s: float = 60.0):
+        if config.estimator not in ESTIMATORS:
+            raise ValueError(f"estimator {config.estimator!r}: one of {', '.join(ESTIMATORS)}")
+        ctx = mp.get_context("spawn")
+        self.conn, child = ctx.Pipe(duplex=True)
+        self.proc = ctx.Process(target=_child_main, args=(child, config), name="phonepilot-vio", daemon=True)
+        self.proc.start()
+        child.close()
+        self.max_frames_in_flight = max_frames_in_flight
+        self.in_flight = 0
+        self.frames_sent = self.frames_dropped = 0
+        self.error = ""
+        if not self.conn.poll(start_timeout_s):
+            self.close()
+            raise BackendError(f"the VIO backend did not start within {start_timeout_s} s")
+        msg = self.conn.recv()
+        if msg[0] != "ready":
+            self.close()
+            raise BackendError(f"the VIO backend failed to start: {msg[1] if len(msg) > 1 else msg}")
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
+
+    @property
+    def alive(self) -> bool:
+        return self.proc.is_alive() and not self.error
+
+    def _send(self, msg) -> None:
+        try:
+            self.conn.send(msg)
+        except (OSError, BrokenPipeError, EOFError) as e:
+            self.error = self.error or f"backend pipe closed: {e}"
+
+    def send_imu(self, samples: list[tuple[float, np.ndarray, np.ndarray]]) -> None:
+        if samples and not self.error:
+            self._send(("imu", samples))
+
+    def send_frame(self, record) -> bool:
+        """Forward a camera record; False (dropped) when max_frames_in_flight are still being processed."""
+        if self.error or self.in_flight >= self.max_frames_in_flight:
+            self.frames_dropped += 1
+            return False
+        self.in_flight += 1
+        self.frames_sent += 1
+        self._send(("frame", record))
+        return True
+
+    def start(self, t: float) -> None:
+        self._send(("start", float(t)))
+
+    def set_failsafe(self, options: FailsafeOptions) -> None:
+        self._send(("failsafe", options))
+
+    def request_stats(self) -> None:
+        self._send(("stats",))
+
+    def poll(self) -> list[tuple]:
+        """Messages that have arrived (never blocks); a dead child sets ``error``."""
+        out = []
+        try:
+            while self.conn.poll(0):
+                msg = self.conn.recv()
+                if msg[0] == "frame_done":
+                    self.in_flight = max(0, self.in_flight - 1)
+                elif msg[0] == "error":
+                    self.error = self.error or msg[1].strip().splitlines()[-1]
+                out.append(msg)
+        except (EOFError, OSError):
+            self.error = self.error or "backend process exited"
+        if not self.error and not self.proc.is_alive():
+            self.error = f"backend process exited (code {self.proc.exitcode})"
+        return out
+
+    def close(self) -> None:
+        """Stop the child (idempotent)."""
+        if self.proc.is_alive():
+            try:
+                self.conn.send(None)
+            except Exception:  # noqa: BLE001
+                pass
+            self.proc.join(timeout=3.0)
+        if self.proc.is_alive():
+            self.proc.terminate()
+            self.proc.join(timeout=2.0)
+        if self.proc.is_alive():
+            self.proc.kill()
+            self.proc.join(timeout=2.0)
+        try:
+            self.conn.close()
+        except OSError:
+            pass
