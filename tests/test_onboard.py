@@ -1,6 +1,8 @@
 """The onboard app against the real-time sim, as separate processes over real sockets (`phonepilot stack`), flown
 by a pymavlink ground station: arm, take off to 1 m, hover (the reported position against the sim's truth),
-a 3-waypoint minimum-snap mission, land, disarm. Plus the plans and the vehicle's mode logic without processes."""
+a 3-waypoint minimum-snap mission, land, disarm, and its GCS .tlog read back; by MAVSDK: the same with a figure-8
+mission; the sim and the onboard app started separately: the onboard app killed in a hover, the autopilot's
+failsafe lands and disarms. Plus the plans and the vehicle's mode logic without processes."""
 import math
 import os
 import re
@@ -133,9 +135,11 @@ class Gcs:
         self.reached: list[int] = []
         self.heartbeats: list = []
         self.texts: list[str] = []
+        self.kinds: set[str] = set()  # every message type received
 
     def _keep(self, m):
         k = m.get_type()
+        self.kinds.add(k)
         if k == "LOCAL_POSITION_NED":
             self.positions.append((m.time_boot_ms, m.x, m.y, m.z))
         elif k == "MISSION_ITEM_REACHED":
@@ -179,6 +183,23 @@ class Gcs:
 def _truth(path):
     rows = np.loadtxt(path)
     return rows[:, 0], rows[:, 1:4]
+
+
+def _truth_rows(path):
+    """The sim's truth file: t (N,) [s], p_w (N, 3) [m], v_w (N, 3) [m/s]."""
+    rows = np.loadtxt(path)
+    return rows[:, 0], rows[:, 1:4], rows[:, 4:7]
+
+
+def _tlog_kinds(path) -> set[str]:
+    """Every message type in a .tlog, read back with pymavlink (a message it cannot parse fails the test)."""
+    log = mavutil.mavlink_connection(str(path))
+    kinds: set[str] = set()
+    while (m := log.recv_match()) is not None:
+        assert m.get_type() != "BAD_DATA", m
+        kinds.add(m.get_type())
+    log.close()
+    return kinds
 
 
 @pytest.fixture
@@ -269,6 +290,10 @@ def test_stack_flight_with_pymavlink(stack):
     assert "phonepilot onboard: " in out and "control steps" in out and "CRASHED" not in out
     assert re.search(r"stopped \(onboard 0, sim 0\)", out), out[-2000:]
     assert (tmp / "gcs.tlog").stat().st_size > 0
+    logged = _tlog_kinds(tmp / "gcs.tlog")
+    assert {"HEARTBEAT", "LOCAL_POSITION_NED", "MISSION_ITEM_REACHED", "COMMAND_ACK"} <= gcs.kinds
+    assert gcs.kinds <= logged, sorted(gcs.kinds - logged)
+    print(f"tlog: {len(logged)} message types, every one of the {len(gcs.kinds)} the GCS received")
     import json
     stats = json.loads((tmp / "stats.json").read_text())
     assert stats["failsafe"] == "" and stats["gcs_handler_errors"] == 0 and stats["anchors"] > 50, stats
@@ -276,9 +301,27 @@ def test_stack_flight_with_pymavlink(stack):
     print(json.dumps(stats, indent=1))
 
 
+def _figure8(n: int = 8, length: float = 1.6, width: float = 0.8, z: float = -1.0) -> np.ndarray:
+    """n waypoints (n, 3) NED [m] on a lemniscate of Gerono (length along x, width along y) through the origin,
+    from just after the origin round both lobes back to it (at s = 2 pi k / n, k = 1..n)."""
+    s = 2.0 * math.pi * np.arange(1, n + 1) / n
+    return np.column_stack([0.5 * length * np.sin(s), 0.5 * width * np.sin(2.0 * s), np.full(n, z)])
+
+
+def test_figure8_waypoints_lie_in_the_flight_box_and_pass_through_home():
+    from sim.world import flight_box
+    lo, hi = flight_box("grasp_lab")
+    w = _figure8()
+    assert np.all(w > lo + 0.3) and np.all(w < hi)
+    assert np.ptp(w[:, 0]) == pytest.approx(1.6, abs=0.05) and np.ptp(w[:, 1]) == pytest.approx(0.8, abs=1e-9)
+    assert np.allclose(w[-1], [0.0, 0.0, -1.0]) and np.allclose(w[len(w) // 2 - 1], [0.0, 0.0, -1.0])
+
+
 def test_stack_flight_with_mavsdk(stack):
-    """The same flight as MAVSDK 4.x flies it (PX4 flavour: MIS_TAKEOFF_ALT, DO_SET_MODE(AUTO, MISSION),
-    GLOBAL_RELATIVE_ALT mission items through the fixed home)."""
+    """The issue's acceptance flight as MAVSDK 4.x flies it (PX4 flavour: MIS_TAKEOFF_ALT, DO_SET_MODE(AUTO,
+    MISSION), GLOBAL_RELATIVE_ALT mission items through the fixed home): connect, arm, take off to 1 m, hover
+    (ODOMETRY within 5 cm of the sim's truth at the same time), a figure-8 mission of 8 waypoints (every one
+    passed by the true vehicle), land, disarm."""
     mavsdk = pytest.importorskip("mavsdk")
     from mavsdk import ComponentType, Configuration, Mavsdk
     from mavsdk.plugins.action import Action, ActionError
@@ -299,6 +342,7 @@ def test_stack_flight_with_mavsdk(stack):
             time.sleep(0.1)
         return False
 
+    waypoints = _figure8()
     m = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
     try:
         m.add_any_connection(f"udpout://127.0.0.1:{port}")
@@ -317,23 +361,185 @@ def test_stack_flight_with_mavsdk(stack):
         act.takeoff()
         assert until(lambda: tel.in_air() and tel.flight_mode() == FlightMode.HOLD, 15.0), tel.flight_mode()
         assert until(lambda: abs(tel.position().relative_altitude_m - 1.0) < 0.05, 5.0), tel.position()
+        hover = {}  # ODOMETRY time [us] (the onboard clock, the sim's) -> position NED [m], 3 s of the hover
+        t_end = time.monotonic() + 3.0
+        while time.monotonic() < t_end:
+            o = tel.odometry()
+            hover[o.time_usec] = (o.position_body.x_m, o.position_body.y_m, o.position_body.z_m)
+            time.sleep(0.02)
         home = GeoHome()
-        legs = [(0.4, 0.0), (0.4, -0.4)]
         items = []
-        for x, y in legs:
-            lat, lon, _ = home.to_global([x, y, -1.0])
-            items.append(MissionItem(lat, lon, 1.0, nan, True, nan, nan, MissionItem.CameraAction.NONE, nan, nan,
+        for x, y, z in waypoints:
+            lat, lon, _ = home.to_global([x, y, z])
+            items.append(MissionItem(lat, lon, -z, nan, True, nan, nan, MissionItem.CameraAction.NONE, nan, nan,
                                      nan, nan, nan, MissionItem.VehicleAction.NONE))
         mis.upload_mission(MissionPlan(items))
+        t_start = tel.odometry().time_usec * 1e-6
         mis.start_mission()
-        assert until(lambda: mis.is_mission_finished(), 25.0), mis.mission_progress()
+        assert until(lambda: mis.is_mission_finished(), 40.0), mis.mission_progress()
+        t_done = tel.odometry().time_usec * 1e-6
+        progress = mis.mission_progress()
         p = tel.position_velocity_ned().position
-        assert abs(p.north_m - 0.4) < 0.1 and abs(p.east_m + 0.4) < 0.1, p
+        assert abs(p.north_m) < 0.1 and abs(p.east_m) < 0.1, p  # the figure-8 ends at home
         act.land()
         assert until(lambda: not tel.in_air(), 20.0)
         assert until(lambda: not tel.armed(), 10.0)  # COM_DISARM_LAND after touchdown
     finally:
         m.destroy()
     time.sleep(1.5)  # the truth file is flushed once a second
-    _, p_true = _truth(truth)
+    t_true, p_true = _truth(truth)
     assert p_true[-1, 2] > GROUND_Z - 0.02 and np.max(-p_true[:, 2]) > 0.9
+    assert progress.current == progress.total == len(waypoints), progress
+
+    errs = []  # hover: telemetry against the truth at the same time
+    for us, xyz in hover.items():
+        i = int(np.argmin(np.abs(t_true - us * 1e-6)))
+        if abs(t_true[i] - us * 1e-6) < 0.003:
+            errs.append(np.linalg.norm(p_true[i] - xyz))
+    assert len(errs) > 15, len(errs)
+    assert max(errs) <= 0.05, (np.median(errs), max(errs))
+
+    flown = p_true[(t_true >= t_start) & (t_true <= t_done)]  # the mission, as the vehicle truly flew it
+    assert len(flown) > 200 * 5
+    miss = [float(np.min(np.linalg.norm(flown - w, axis=1))) for w in waypoints]
+    assert max(miss) < 0.06, miss  # every waypoint passed
+    assert np.ptp(flown[:, 0]) > 1.5 and np.min(flown[:, 1]) < -0.35 and np.max(flown[:, 1]) > 0.35  # both lobes
+    assert np.all(flown[:, 2] < -0.85) and np.all(flown[:, 2] > -1.15)  # at 1 m throughout
+    print(f"MAVSDK: hover error median {1000 * np.median(errs):.1f} mm, max {1000 * max(errs):.1f} mm; figure-8 "
+          f"in {t_done - t_start:.1f} s, waypoint misses [mm] {[round(1000 * e, 1) for e in miss]}")
+
+
+# ---------------------------------------------------------------------------------------------- offboard loss
+class _Proc:
+    """A `python -m phonepilot ...` child in its own process group, its output lines kept; ready once a line
+    contains ``ready_text``."""
+
+    def __init__(self, args: list[str], ready_text: str, timeout: float = 60.0):
+        self.proc = subprocess.Popen([sys.executable, "-m", "phonepilot", *args], cwd=ROOT, stdout=subprocess.PIPE,
+                                     stderr=subprocess.STDOUT, text=True, start_new_session=True)
+        self.lines: list[str] = []
+        ready = threading.Event()
+
+        def read():
+            for line in self.proc.stdout:
+                self.lines.append(line)
+                if ready_text in line:
+                    ready.set()
+        threading.Thread(target=read, daemon=True).start()
+        assert ready.wait(timeout), "".join(self.lines)
+
+    def stop(self) -> int:
+        """SIGINT to the group, wait; SIGKILL the group (children left over too). The exit status."""
+        try:
+            if self.proc.poll() is None:
+                os.killpg(self.proc.pid, signal.SIGINT)
+                try:
+                    self.proc.wait(30.0)
+                except subprocess.TimeoutExpired:
+                    pass
+            os.killpg(self.proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        return self.proc.wait(5.0)
+
+
+class _SimListener:
+    """pymavlink on the sim's autopilot port (as a second client): keeps the autopilot's HEARTBEATs (sim-free
+    wall time, base_mode, custom_mode), STATUSTEXTs and the newest ATTITUDE time (the sim clock) [s]."""
+
+    def __init__(self, port: int):
+        self.c = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=255, source_component=191)
+        self.heartbeats: list = []
+        self.texts: list[str] = []
+        self.t_sim = float("nan")
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self):
+        next_hb = 0.0
+        while not self._stop.is_set():
+            if time.monotonic() >= next_hb:  # the sim forgets clients silent for 10 s
+                self.c.mav.heartbeat_send(MAV.MAV_TYPE_GCS, MAV.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+                next_hb = time.monotonic() + 1.0
+            m = self.c.recv_match(blocking=True, timeout=0.05)
+            if m is None:
+                continue
+            k = m.get_type()
+            if k == "HEARTBEAT" and m.get_srcSystem() == 1:
+                self.heartbeats.append((time.monotonic(), m.base_mode, m.custom_mode))
+            elif k == "STATUSTEXT":
+                self.texts.append(m.text)
+            elif k == "ATTITUDE":
+                self.t_sim = m.time_boot_ms * 1e-3
+
+    def close(self):
+        self._stop.set()
+        self._thread.join(5.0)
+        self.c.close()
+
+
+def test_onboard_killed_in_a_hover_the_autopilot_failsafe_lands_and_disarms(tmp_path):
+    """The sim and the onboard app as separate processes; pymavlink arms and takes off to 1 m; the onboard app
+    is killed (SIGKILL: no goodbye) in the hover. The sim's autopilot, without setpoints, descends: touchdown at
+    <= 0.5 m/s (the truth file), no crash (the sim runs on, exits 0 on Ctrl-C), HEARTBEAT disarmed and the
+    STATUSTEXT "failsafe: landed, disarmed" on the sim's own MAVLink port."""
+    mav_port, sensor_port, gcs_port = _free_port(), _free_port(socket.SOCK_STREAM), _free_port()
+    truth = tmp_path / "truth.txt"
+    sim = _Proc(["sim", "--camera", "landmarks", "--mavlink-port", str(mav_port), "--sensor-port",
+                 str(sensor_port), "--truth", str(truth)], "phonepilot sim: MAVLink")
+    onboard = listener = None
+    try:
+        onboard = _Proc(["onboard", "--sensor-port", str(sensor_port), "--autopilot-port", str(mav_port),
+                         "--gcs-port", str(gcs_port)], "phonepilot onboard: ground stations")
+        listener = _SimListener(mav_port)
+        gcs = Gcs(gcs_port)
+        gcs.wait("HEARTBEAT", 10.0, lambda m: m.get_srcSystem() == 1)
+        deadline = time.monotonic() + 20.0
+        while gcs.command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, 1) != MAV.MAV_RESULT_ACCEPTED:
+            assert time.monotonic() < deadline, gcs.texts
+            time.sleep(0.5)
+        assert gcs.command(MAV.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 1.0) == MAV.MAV_RESULT_ACCEPTED
+        gcs.mode(AUTO_LOITER, 15.0)
+        t_hover = time.monotonic()
+        while time.monotonic() - t_hover < 2.0:
+            gcs.wait("LOCAL_POSITION_NED", 2.0)
+        gcs.c.close()
+        assert any(b & MAV.MAV_MODE_FLAG_SAFETY_ARMED and c == 0 for _, b, c in listener.heartbeats)  # offboard
+        t_kill = listener.t_sim
+        onboard.proc.send_signal(signal.SIGKILL)
+        assert onboard.proc.wait(5.0) == -signal.SIGKILL
+        wall_kill = time.monotonic()
+        deadline = wall_kill + 25.0
+        while time.monotonic() < deadline and not any(
+                t > wall_kill and not b & MAV.MAV_MODE_FLAG_SAFETY_ARMED for t, b, _ in listener.heartbeats):
+            time.sleep(0.2)
+        after = [(b, c) for t, b, c in listener.heartbeats if t > wall_kill]
+        assert after and not after[-1][0] & MAV.MAV_MODE_FLAG_SAFETY_ARMED, (after[-5:], listener.texts)
+        assert any(b & MAV.MAV_MODE_FLAG_SAFETY_ARMED and c == 1 for b, c in after)  # the failsafe landing
+        t_disarmed = time.monotonic() - wall_kill
+        time.sleep(1.5)  # the truth file is flushed once a second
+        assert sim.proc.poll() is None, "".join(sim.lines[-10:])  # no crash stopped it
+    finally:
+        if listener is not None:
+            listener.close()
+        if onboard is not None:
+            onboard.stop()  # its backend child, if the kill left it
+        status = sim.stop()
+    out = "".join(sim.lines)
+    assert status == 0 and "CRASHED" not in out, out[-2000:]
+    assert any("landing" in x for x in listener.texts) and "failsafe: landed, disarmed" in listener.texts
+
+    t, p, v = _truth_rows(truth)
+    at_kill = p[np.argmin(np.abs(t - t_kill))]
+    assert at_kill[2] == pytest.approx(-1.0, abs=0.1) and np.hypot(*at_kill[:2]) < 0.1, at_kill  # hovering
+    near_floor = (t > t_kill) & (p[:, 2] > GROUND_Z - 0.15)  # the last 15 cm of the descent and after
+    v_td = float(np.max(v[near_floor, 2]))
+    drift = float(np.hypot(*(p[-1, :2] - at_kill[:2])))
+    t_td = float(t[near_floor][0] - t_kill)
+    print(f"offboard loss: touchdown {v_td:.2f} m/s, 15 cm above the floor {t_td:.1f} s after the kill (sim clock), disarmed "
+          f"{t_disarmed:.1f} s after it (wall), horizontal drift {100 * drift:.0f} cm")
+    assert 0.05 < v_td <= 0.5, v_td
+    from sim.world import flight_box
+    lo, hi = flight_box("grasp_lab")  # the failsafe has no position (the phone's poses stopped): it drifts
+    assert p[-1, 2] > GROUND_Z - 0.02 and np.all(p[-1, :2] > lo[:2]) and np.all(p[-1, :2] < hi[:2]), p[-1]
