@@ -82,7 +82,9 @@ class MavEndpoint:
 
         Each datagram is parsed on its own, so a truncated or corrupt datagram cannot swallow the next one."""
         out = []
+        confirm = getattr(self.transport, "confirm", None)  # transports that learn their clients (bridge/udp.py)
         for data in self.transport.read():
+            n_before = len(out)
             try:
                 msgs = self._rx.parse_buffer(data) or []
             except Exception:  # pymavlink raises on some malformed input even in robust mode
@@ -98,6 +100,8 @@ class MavEndpoint:
                     out.append(m)
                     if self.tap is not None:
                         self._tap(bytes(m.get_msgbuf()), False)
+            if confirm is not None and len(out) > n_before and hasattr(data, "addr"):
+                confirm(data.addr)
         self.received += len(out)
         return out
 

@@ -1,8 +1,12 @@
 """A UDP datagram Transport (bridge.codec.Transport) on a non-blocking socket.
 
-Server use: bind (host, port) (port 0: any free port, see ``address``); every datagram received teaches the
-transport its sender, and ``write`` sends to every sender heard from in the last ``client_timeout_s`` (at most
-``max_clients``, the most recent kept) plus the optional fixed ``peer``. Client use: no bind, a ``peer`` only.
+Server use: bind (host, port) (port 0: any free port, see ``address``); ``write`` sends to every client heard
+from in the last ``client_timeout_s`` (at most ``max_clients``, the most recent kept) plus the optional fixed
+``peer``. A sender becomes a client only when its datagram is confirmed: the datagrams ``read`` returns are
+``Datagram`` objects (bytes with the sender's ``addr``), and the endpoint calls ``confirm(addr)`` for those that
+held an accepted MAVLink message (bridge.codec.MavEndpoint does), so garbage, bad signatures and floods from
+spoofed addresses never take a client's place. ``learn_unconfirmed=True`` learns every sender (the old way).
+Client use: no bind, a ``peer`` only.
 
 ``read`` is bounded: at most ``max_datagrams`` per call (the rest wait in the socket for the next call);
 datagrams longer than ``max_size`` bytes are dropped and counted. Socket errors on send (no route, buffer full,
@@ -18,12 +22,23 @@ from typing import Callable
 Address = tuple[str, int]
 
 
+class Datagram(bytes):
+    """A received datagram: its bytes, and ``addr`` (host, port), its sender."""
+
+    addr: Address
+
+    def __new__(cls, data: bytes, addr: Address) -> "Datagram":
+        d = super().__new__(cls, data)
+        d.addr = addr
+        return d
+
+
 class UdpTransport:
     """Non-blocking UDP transport. ``clock`` [s] (default time.monotonic) ages the client list."""
 
     def __init__(self, bind: Address | None = None, peer: Address | None = None, *, max_datagrams: int = 64,
                  max_size: int = 2048, max_clients: int = 8, client_timeout_s: float = 10.0,
-                 clock: Callable[[], float] = time.monotonic):
+                 clock: Callable[[], float] = time.monotonic, learn_unconfirmed: bool = False):
         if bind is None and peer is None:
             raise ValueError("UdpTransport needs a bind address, a peer, or both")
         if max_datagrams < 1 or max_size < 1 or max_clients < 0:
@@ -38,6 +53,7 @@ class UdpTransport:
         self.max_clients = max_clients
         self.client_timeout_s = client_timeout_s
         self.clock = clock
+        self.learn_unconfirmed = learn_unconfirmed
         self._clients: OrderedDict[Address, float] = OrderedDict()
         self.oversized = 0
         self.send_errors = 0
@@ -55,9 +71,9 @@ class UdpTransport:
         now = self.clock()
         return [a for a, t in self._clients.items() if now - t <= self.client_timeout_s]
 
-    def read(self) -> list[bytes]:
+    def read(self) -> list[Datagram]:
         """Up to max_datagrams datagrams waiting now, oldest first (never blocks)."""
-        out: list[bytes] = []
+        out: list[Datagram] = []
         for _ in range(self.max_datagrams):
             try:
                 data, addr = self.sock.recvfrom(self.max_size + 1)
@@ -69,11 +85,13 @@ class UdpTransport:
                 self.oversized += 1
                 continue
             self.datagrams_in += 1
-            self._learn(addr)
-            out.append(data)
+            if self.learn_unconfirmed:
+                self.confirm(addr)
+            out.append(Datagram(data, addr))
         return out
 
-    def _learn(self, addr: Address) -> None:
+    def confirm(self, addr: Address) -> None:
+        """Make addr a client (refresh it): its datagram held a valid, accepted message."""
         if self.max_clients == 0 or addr == self.peer:
             return
         self._clients[addr] = self.clock()

@@ -196,11 +196,49 @@ def test_udp_transport_bounded_reads_oversize_and_replies():
         while srv.oversized == 0 and time.monotonic() < deadline:
             srv.read()
         assert srv.oversized == 1
+        assert srv.clients == []  # raw bytes teach nothing: a sender is a client once confirmed
+        assert all(d.addr[1] == cli.getsockname()[1] for d in got)
+        srv.confirm(got[0].addr)
         assert [c[1] for c in srv.clients] == [cli.getsockname()[1]]
         srv.write(b"hello")
         assert cli.recvfrom(100)[0] == b"hello"
     finally:
         cli.close()
+        srv.close()
+
+
+def test_only_senders_of_valid_mavlink_become_clients():
+    """Garbage, and packets from a spoofed flood, never take a client slot; the ground station that sends a valid
+    message does, and only it gets our replies."""
+    srv = UdpTransport(bind=("127.0.0.1", 0), max_clients=2)
+    ep = MavEndpoint(srv, 1, 1)
+    gcs_tx = MavEndpoint(pipe_pair()[0], 255, 190)  # only to pack the packet
+    heartbeat = gcs_tx.mav.heartbeat_encode(MAV.MAV_TYPE_GCS, MAV.MAV_AUTOPILOT_INVALID, 0, 0, 0).pack(gcs_tx.mav)
+    junk = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(4)]
+    gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    gcs.settimeout(1.0)
+    try:
+        rng = np.random.default_rng(0)
+        for k, j in enumerate(junk):
+            j.sendto(rng.integers(0, 256, 40, dtype=np.uint8).tobytes(), srv.address)
+            j.sendto(heartbeat[:-3], srv.address)  # truncated
+        gcs.sendto(heartbeat, srv.address)
+        got, deadline = [], time.monotonic() + 2.0
+        while not got and time.monotonic() < deadline:
+            got = ep.poll()
+        while time.monotonic() < deadline and srv.datagrams_in < 9:
+            ep.poll()
+        assert [m.get_type() for m in got] == ["HEARTBEAT"] and ep.bad_packets >= 8
+        assert srv.clients == [gcs.getsockname()]
+        srv.write(b"reply")
+        assert gcs.recvfrom(100)[0] == b"reply"
+        for j in junk:
+            j.settimeout(0.05)
+            with pytest.raises(socket.timeout):
+                j.recvfrom(100)
+    finally:
+        for j in junk + [gcs]:
+            j.close()
         srv.close()
 
 

@@ -117,7 +117,9 @@ def _fly_with_fake_clock(sim, fake, until_s, takeoff_s, stop_commands_s, mocap: 
             q, thrust = hover_command(tr, np.array(p_d))
             send_attitude_target(link, t, q, [0.0, 0.0, 0.0], thrust)
         else:
-            link.transport.write(b"")  # the sim learns our address before we arm it
+            if int(round(t * 200)) % 200 == 0:  # the sim learns our address (a valid message) before we arm it
+                link.send(link.mav.heartbeat_encode(MAV.MAV_TYPE_ONBOARD_CONTROLLER, MAV.MAV_AUTOPILOT_INVALID,
+                                                    0, 0, 0))
 
     fake.on_sleep = controller
     msgs = []

@@ -54,6 +54,9 @@ class Recorder:
         self.seq += [(False, bytes(d)) for d in got]
         return got
 
+    def confirm(self, addr) -> None:
+        self.inner.confirm(addr)
+
 
 def test_gcs_session_logged_both_ways_and_read_back(tmp_path):
     path = tmp_path / "session.tlog"
