@@ -216,6 +216,7 @@ def test_only_senders_of_valid_mavlink_become_clients():
     heartbeat = gcs_tx.mav.heartbeat_encode(MAV.MAV_TYPE_GCS, MAV.MAV_AUTOPILOT_INVALID, 0, 0, 0).pack(gcs_tx.mav)
     junk = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(4)]
     gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    gcs.bind(("127.0.0.1", 0))
     gcs.settimeout(1.0)
     try:
         rng = np.random.default_rng(0)
