@@ -311,5 +311,17 @@ class MissionBuilder:
         return self._append("land", Ramp(self._p, np.array([0.0, 0.0, o.touchdown_speed]), self._yaw,
                                          h / o.touchdown_speed))
 
+    def land_from_here(self) -> bool:
+        """Land straight below from wherever the mission is: the full landing above the flare height, touchdown
+        speed below it, nothing on the floor. Returns whether a landing piece was added."""
+        o = self.options
+        if self._p[2] < o.ground_z - o.flare_height - 1e-2:
+            self.land()
+        elif self._p[2] < o.ground_z - 1e-2:
+            self.touchdown()
+        else:
+            return False
+        return True
+
     def build(self, name: str = "", metadata: Optional[dict] = None) -> Mission:
         return Mission(list(self._pieces), name, metadata)

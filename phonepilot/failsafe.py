@@ -98,9 +98,5 @@ def hold_and_land(t: float, p_w: np.ndarray, R_wb: np.ndarray, mission_options: 
     Below the flare height it descends at touchdown speed at once; on the floor it only holds."""
     p = np.asarray(p_w, float)
     b = MissionBuilder(p, euler_zyx(R_wb)[2], mission_options).hover(options.hold_s)
-    o = mission_options
-    if p[2] < o.ground_z - o.flare_height - 1e-2:
-        b.land()
-    elif p[2] < o.ground_z - 1e-2:
-        b.touchdown()
+    b.land_from_here()
     return ShiftedMission(b.build("failsafe"), t)

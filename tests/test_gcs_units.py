@@ -144,19 +144,25 @@ def test_box_geofence_result_codes():
 
 
 # ----------------------------------------------------------------------------------- mission timeouts
-def test_mission_upload_rerequests_then_cancels_and_keeps_old_mission():
+def _mission_link(options: MissionOptions = MissionOptions()):
+    """A GCS endpoint and a MissionService over a pipe; deliver(msg, now) sends msg, lets the service handle
+    and answer it at time now [s], and returns what reaches the GCS."""
     a, b = pipe_pair()
-    gcs = MavEndpoint(a, 255, 190)
-    veh = MavEndpoint(b, 1, 1)
-    svc = MissionService(veh.mav, GeoHome(), BoxGeofence(), MissionOptions(timeout_s=1.5, max_retries=2))
+    gcs, veh = MavEndpoint(a, 255, 190), MavEndpoint(b, 1, 1)
+    svc = MissionService(veh.mav, GeoHome(), BoxGeofence(), options)
 
-    def deliver(msg, now):
+    def deliver(msg, now=0.0):
         gcs.send(msg)
         for m in veh.poll():
             svc.handle(m, now)
         for m in svc.poll(now):
             veh.send(m)
         return gcs.poll()
+    return gcs, svc, deliver
+
+
+def test_mission_upload_rerequests_then_cancels_and_keeps_old_mission():
+    gcs, svc, deliver = _mission_link(MissionOptions(timeout_s=1.5, max_retries=2))
 
     out = deliver(gcs.mav.mission_count_encode(1, 1, 1, 0), 0.0)
     assert [(m.get_type(), m.seq) for m in out] == [("MISSION_REQUEST_INT", 0)]
@@ -316,18 +322,7 @@ def test_server_long_statustext_is_chunked_and_backlog_bounded():
 
 
 def test_legacy_mission_item_float_upload_and_download_and_count_restart():
-    a, b = pipe_pair()
-    gcs = MavEndpoint(a, 255, 190)
-    veh = MavEndpoint(b, 1, 1)
-    svc = MissionService(veh.mav, GeoHome(), BoxGeofence())
-
-    def deliver(msg, now=0.0):
-        gcs.send(msg)
-        for m in veh.poll():
-            svc.handle(m, now)
-        for m in svc.poll(now):
-            veh.send(m)
-        return gcs.poll()
+    gcs, svc, deliver = _mission_link()
 
     deliver(gcs.mav.mission_count_encode(1, 1, 2, 0))
     out = deliver(gcs.mav.mission_count_encode(1, 1, 1, 0))  # the GCS retried its COUNT, now with 1 item

@@ -91,15 +91,9 @@ def takeoff(t: float, p_w, yaw: float, altitude_m: float) -> Plan:
 
 def land(t: float, p_w, yaw: float, land_speed: float = 0.5) -> Plan:
     """Straight down from p_w to the floor (min-snap to the flare height, then touchdown speed)."""
-    o = _options(land_speed)
-    p = np.asarray(p_w, float)
-    b = MissionBuilder(p, yaw, o)
-    if p[2] < o.ground_z - o.flare_height - 1e-2:
-        b.land()
-    elif p[2] < o.ground_z - 1e-2:
-        b.touchdown()
-    else:
-        b.hover(0.1)
+    b = MissionBuilder(np.asarray(p_w, float), yaw, _options(land_speed))
+    if not b.land_from_here():
+        b.hover(0.1)  # already on the floor
     return Plan(b.build("land"), t, "land", end_phase="done")
 
 
