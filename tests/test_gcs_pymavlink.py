@@ -223,27 +223,13 @@ def test_mission_upload_download_round_trip_and_flight(link):
     assert gcs.command(MAV.MAV_CMD_DO_SET_MODE, 1, 4, 4) == MAV.MAV_RESULT_DENIED
 
 
-def _count(gcs, kind, window_s):
-    gcs.drain()
-    n, end = 0, time.monotonic() + window_s
-    while time.monotonic() < end:
-        if gcs.c.recv_match(type=kind, blocking=True, timeout=max(0.01, end - time.monotonic())) is not None:
-            n += 1
-    return n
-
-
-def test_set_message_interval_changes_rate(link):
+def test_set_message_interval_acked_over_udp_and_read_back(link):
+    """The command protocol over UDP (the rates themselves: test_gcs_units, on the server's clock)."""
     st, gcs = link
     att = MAV.MAVLINK_MSG_ID_ATTITUDE
-    assert gcs.command(MAV.MAV_CMD_SET_MESSAGE_INTERVAL, att, -1) == MAV.MAV_RESULT_ACCEPTED
-    assert _count(gcs, "ATTITUDE", 0.3) == 0
     assert gcs.command(MAV.MAV_CMD_SET_MESSAGE_INTERVAL, att, 500_000) == MAV.MAV_RESULT_ACCEPTED  # 2 Hz
-    slow = _count(gcs, "ATTITUDE", 1.0)
-    assert 1 <= slow <= 4
     gcs.mav.command_int_send(1, 1, 0, MAV.MAV_CMD_SET_MESSAGE_INTERVAL, 0, 0, att, 25_000, 0, 0, 0, 0, 0)  # 40 Hz
     assert gcs.wait("COMMAND_ACK", cond=lambda m: m.command == MAV.MAV_CMD_SET_MESSAGE_INTERVAL).result == 0
-    fast = _count(gcs, "ATTITUDE", 1.0)
-    assert fast >= 10 and fast > 3 * slow
     assert gcs.command(MAV.MAV_CMD_GET_MESSAGE_INTERVAL, att) == 0
     assert gcs.wait("MESSAGE_INTERVAL").interval_us == 25_000
     assert gcs.command(MAV.MAV_CMD_SET_MESSAGE_INTERVAL, MAV.MAVLINK_MSG_ID_HEARTBEAT, -1) == MAV.MAV_RESULT_DENIED

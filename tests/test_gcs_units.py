@@ -279,6 +279,35 @@ def _server_pair(vehicle=None, **opts):
     return gcs, vehicle, GcsServer(vehicle, b, GcsOptions(**opts))
 
 
+def test_message_interval_sets_the_stream_rate_on_the_server_clock():
+    """ATTITUDE counted over 10 s of the server's own clock (stepped at 200 Hz): off, 2 Hz, then 40 Hz."""
+    gcs, veh, srv = _server_pair()
+    att = MAV.MAVLINK_MSG_ID_ATTITUDE
+    clock = {"t": 0.0}
+
+    def count_for(seconds: float) -> int:
+        n = 0
+        for _ in range(int(round(seconds * 200))):
+            srv.step(clock["t"])
+            clock["t"] += 0.005
+            n += sum(m.get_type() == "ATTITUDE" for m in gcs.poll())
+        return n
+
+    def set_interval(us: float) -> None:
+        gcs.send(gcs.mav.command_long_encode(1, 1, MAV.MAV_CMD_SET_MESSAGE_INTERVAL, 0, att, us, 0, 0, 0, 0, 0))
+        count_for(0.005)
+
+    assert count_for(10.0) == 100  # the default 10 Hz
+    set_interval(-1)
+    assert count_for(10.0) == 0
+    set_interval(500_000)
+    assert 19 <= count_for(10.0) <= 21  # the phase of the first one after the change: +-1
+    set_interval(25_000)
+    assert 399 <= count_for(10.0) <= 401
+    set_interval(0)  # back to the default
+    assert 99 <= count_for(10.0) <= 101
+
+
 def test_server_command_int_takeoff_frames_and_failing_vehicle():
     gcs, veh, srv = _server_pair(_Raising())
     srv.step(0.0)
