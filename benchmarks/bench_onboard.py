@@ -111,7 +111,7 @@ def main() -> None:
     stats = json.loads((tmp / "stats.json").read_text())
     print(json.dumps({"camera": a.camera, "hover_s": a.hover, "cpu_percent_by_process": cpu,
                       "onboard": {k: stats[k] for k in ("period_ms", "jitter_ms", "step_ms", "control_steps",
-                                                        "missed_periods", "cpu_percent", "backend_cpu_percent",
+                                                        "missed_periods", "startup_backlog", "cpu_percent", "backend_cpu_percent",
                                                         "frames_forwarded", "frames_dropped", "anchors",
                                                         "failsafe")},
                       "backend_frame_ms": {k: stats["backend"].get(k) for k in ("frame_ms_median", "frame_ms_p99")},

@@ -321,6 +321,8 @@ class RealtimeSim:
         self._v_ap = s0.v_w
         self._next_frame_k = 0
         self._frame_index = 0
+        self._captures: list[tuple[int, float, np.ndarray, np.ndarray]] = []
+        self._imu_sent = False
         self._record_truth(0.0, s0)
 
     # --- public --------------------------------------------------------------------------------------------
@@ -388,6 +390,9 @@ class RealtimeSim:
                 if self._truth_file is not None:
                     self._truth_file.flush()
             self.sensors.pump()
+            if self._captures and self._imu_sent:
+                self._run_captures()
+            self._imu_sent = False
         end = clock()
         st.busy_s += end - busy_since
         st.wall_s += end - wall0
@@ -405,8 +410,8 @@ class RealtimeSim:
         t = k * dt
         cam = self.camera
         if cam is not None and k >= self._next_frame_k:
-            if not cam.capture(self._frame_index, t, state.R_wb, state.p_w):
-                self.stats.render_skipped += 1
+            # the pose now; the camera's work (ms) once the next IMU sample is on the wire (_run_captures)
+            self._captures.append((self._frame_index, t, state.R_wb.copy(), state.p_w.copy()))
             self._frame_index += 1
             self._next_frame_k = int(math.ceil(self._frame_index / (cam.rate_hz * dt) - 1e-6))
         if k % self.imu_every == 0:
@@ -414,6 +419,8 @@ class RealtimeSim:
                 self._deliver_frames(t)
             imu = self._imu_sampler.sample(t, state)
             self.sensors.publish_imu(t, imu.accel_b, imu.gyro_b)
+            self.sensors.pump()  # on the wire now, not after the autopilot's step
+            self._imu_sent = True
             if k:
                 self._record_truth(t, state)
         if k % self.ap_every == 0:
@@ -435,6 +442,15 @@ class RealtimeSim:
                 self.telemetry.status_text(f"crash: {reason}"[:50], 0)
                 return self.options.stop_on_crash
         return False
+
+    def _run_captures(self) -> None:
+        """The frames due since the last IMU sample: a landmark projection or a render submission costs
+        milliseconds, so it runs just after an IMU sample is sent (the physics steps it delays catch up before the
+        next sample is due, 5 ms later)."""
+        for frame_index, t, R_wb, p_wb in self._captures:
+            if not self.camera.capture(frame_index, t, R_wb, p_wb):
+                self.stats.render_skipped += 1
+        self._captures.clear()
 
     def _deliver_frames(self, t: float) -> None:
         for item in self.camera.deliver(t):

@@ -8,8 +8,9 @@ missions, phonepilot/onboard/plans.py) and serves ground stations (bridge/gcs_se
 Loop (main thread): wait up to 10 ms for sensor data; IMU samples go to the front and, batched, to the backend;
 camera records to the backend (after the first take-off; at most ``max_frames_in_flight`` unprocessed); the
 backend's estimates re-anchor the front; one control step per loop at the newest IMU sample (200 Hz: the IMU
-paces the loop; samples that arrive together are integrated and count as missed control periods); the GCS
-server steps every loop; the autopilot's messages are drained (its STATUSTEXTs forwarded to the GCS).
+paces the loop; samples that arrive together are integrated and count as missed control periods, except the
+backlog queued while the app started, ``startup_backlog``); the GCS server steps every loop; the autopilot's
+messages are drained (its STATUSTEXTs forwarded to the GCS).
 
 Parameters served beyond bridge/gcs_server.py default_params (live, range checked): position gains PP_KX_XY,
 PP_KX_Z [N/m], PP_KV_XY, PP_KV_Z [N s/m], PP_MAX_TILT [deg]; failsafe PP_FS_BLIND [s], PP_FS_SIGMA [m],
@@ -208,8 +209,9 @@ class OnboardApp:
         self.n_imu = 0
         self.t_imu = -math.inf
         self.wall_last_imu = time.monotonic()
-        self.stats = {"control_steps": 0, "missed_periods": 0, "anchors": 0, "anchors_refused": 0,
-                      "front_resets": 0, "frames_forwarded": 0, "sensor_errors": 0, "autopilot_status": 0}
+        self.stats = {"control_steps": 0, "missed_periods": 0, "startup_backlog": 0, "anchors": 0,
+                      "anchors_refused": 0, "front_resets": 0, "frames_forwarded": 0, "sensor_errors": 0,
+                      "autopilot_status": 0}
         maxlen = None if o.record_timing else 100_000
         self.periods: deque[float] = deque(maxlen=maxlen)
         self.step_ms: deque[float] = deque(maxlen=maxlen)
@@ -311,6 +313,7 @@ class OnboardApp:
             self.stats["anchors_refused"] += 1
 
     def _control(self, imu: list[ImuRecord]) -> None:
+        first = self.t_imu == -math.inf
         for r in imu:
             a, g = (r.accel_b, r.gyro_b) if self.calibration is None else self.calibration.apply(r.accel_b, r.gyro_b)
             s = ImuSample(r.t_capture, a, g)
@@ -327,7 +330,10 @@ class OnboardApp:
                 self.front.add_imu(s)
                 self.stats["front_resets"] += 1
             self.n_imu += 1
-        self.stats["missed_periods"] += len(imu) - 1
+        if first:  # what queued while the app started: not a period the loop missed
+            self.stats["startup_backlog"] += len(imu) - 1
+        else:
+            self.stats["missed_periods"] += len(imu) - 1
         self.wall_last_imu = time.monotonic()
         t = self.t_imu
         nav = self.front.state() if self.front.anchored else None

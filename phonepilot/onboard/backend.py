@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 import multiprocessing as mp
+import os
 import signal
 import time
 import traceback
@@ -38,7 +39,8 @@ class BackendError(RuntimeError):
 class BackendConfig:
     """estimator: smoother or ekf; camera_model: sim.camera.CameraModel; images: rendered frames (else landmark
     tracks); initial: estimator.types.NavEstimate on the pad (t ignored); imu_calibration: ImuCalibration or
-    None; failsafe: the divergence thresholds."""
+    None; failsafe: the divergence thresholds; nice: added to the child's scheduling niceness (the estimator
+    yields the CPU to the 200 Hz control loop, as a phone's vision thread yields to its control thread) [5]."""
 
     estimator: str
     camera_model: object
@@ -46,6 +48,7 @@ class BackendConfig:
     initial: object
     imu_calibration: object = None
     failsafe: FailsafeOptions = FailsafeOptions()
+    nice: int = 15
 
 
 def _make_source(c: BackendConfig):
@@ -66,6 +69,8 @@ def _trim(src) -> None:
 
 def _child_main(conn, config: BackendConfig) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the group: the parent stops us
+    if config.nice > 0:
+        os.nice(config.nice)
     try:
         from estimator.types import ImuSample
         src = _make_source(config)
