@@ -60,7 +60,10 @@ CAPABILITIES = (MAV.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | MAV.MAV_PROTOCOL_CAP
 
 
 def default_params() -> ParamTable:
-    """The parameters the server serves unless given a table (vehicles add on_change callbacks to them)."""
+    """The parameters the server serves unless given a table (vehicles add on_change callbacks to them).
+
+    PP_ESTIMATOR is the estimator the vehicle runs (phonepilot/onboard/app.py: initialised from --estimator;
+    a change on the ground, disarmed, restarts the VIO backend with the other one; refused while armed)."""
     R, I = ParamType.REAL32, ParamType.INT32
     return ParamTable([
         ParamSpec("MIS_TAKEOFF_ALT", R, 1.0, 0.2, 3.0, "take-off altitude above home when none is given", "m"),
@@ -68,8 +71,7 @@ def default_params() -> ParamTable:
         ParamSpec("MPC_LAND_SPEED", R, 0.3, 0.1, 1.0, "descent speed when landing", "m/s"),
         ParamSpec("COM_DISARM_LAND", R, 2.0, 0.0, 20.0, "disarm this long after landing (0: never)", "s"),
         ParamSpec("PP_EXP_SPEED", R, 0.9, 0.1, 2.5, "default experiment maximum speed", "m/s"),
-        ParamSpec("PP_ESTIMATOR", I, 0, 0, 1, "state estimator: 0 smoother, 1 EKF"),
-        ParamSpec("PP_CAM_RATE", I, 30, 10, 60, "camera frame rate", "Hz"),
+        ParamSpec("PP_ESTIMATOR", I, 0, 0, 1, "VIO estimator running: 0 smoother, 1 EKF (set when landed)"),
     ])
 
 

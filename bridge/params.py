@@ -11,10 +11,12 @@ Bytewise floats of some ints are signalling NaNs, which Python's float conversio
 INT32 parameters are limited to |value| <= 2**22, whose encodings are denormals or ordinary floats and survive
 any float32 <-> float64 round trip.
 
-Refusals. A PARAM_SET with a NaN/inf value, a value out of [min, max], or a non-integer for an INT32 is not
-applied: the table answers with PARAM_VALUE carrying the unchanged value (the protocol's only "no") and a
-STATUSTEXT naming the reason. A PARAM_SET or PARAM_REQUEST_READ for an unknown id is answered with a
+Refusals. A PARAM_SET with a NaN/inf value, a value out of [min, max], a non-integer for an INT32, or a value
+the parameter's ``guard`` refuses (the vehicle's state forbids the change now, e.g. the estimator while armed)
+is not applied: the table answers with PARAM_VALUE carrying the unchanged value (the protocol's only "no") and
+a STATUSTEXT naming the reason. A PARAM_SET or PARAM_REQUEST_READ for an unknown id is answered with a
 STATUSTEXT only (a PARAM_VALUE for an id that does not exist would create it in a client's cache).
+A value the vehicle changes itself (a change it had to undo) is announced with ``ParamService.announce``.
 """
 from __future__ import annotations
 
@@ -94,11 +96,14 @@ class ParamTable:
         self._index: dict[str, int] = {}
         self._values: dict[str, float] = {}
         self._callbacks: dict[str, Callable[[str, float], None]] = {}
+        self._guards: dict[str, Callable[[str, float], None]] = {}
         for s in specs:
             self.add(s)
 
-    def add(self, spec: ParamSpec, on_change: Callable[[str, float], None] | None = None) -> None:
-        """Add a parameter at its default; on_change(name, new_value) runs after every accepted change."""
+    def add(self, spec: ParamSpec, on_change: Callable[[str, float], None] | None = None,
+            guard: Callable[[str, float], None] | None = None) -> None:
+        """Add a parameter at its default; on_change(name, new_value) runs after every accepted change;
+        guard(name, new_value) runs before a change and refuses it by raising ParamError (the value is kept)."""
         if spec.name in self._index:
             raise ParamError(f"parameter {spec.name} defined twice")
         self._index[spec.name] = len(self._specs)
@@ -106,10 +111,16 @@ class ParamTable:
         self._values[spec.name] = float(spec.default)
         if on_change is not None:
             self._callbacks[spec.name] = on_change
+        if guard is not None:
+            self._guards[spec.name] = guard
 
-    def on_change(self, name: str, callback: Callable[[str, float], None]) -> None:
+    def on_change(self, name: str, callback: Callable[[str, float], None],
+                  guard: Callable[[str, float], None] | None = None) -> None:
+        """Set the change callback (and guard, if given) of an existing parameter (see add)."""
         self.spec(name)
         self._callbacks[name] = callback
+        if guard is not None:
+            self._guards[name] = guard
 
     def __len__(self) -> int:
         return len(self._specs)
@@ -154,12 +165,16 @@ class ParamTable:
             v = struct.unpack("<f", struct.pack("<f", v))[0]  # what the wire can carry
         return v
 
-    def set(self, name: str, value: float) -> float:
-        """Set a value (raises ParamError and keeps the old one if refused); returns the stored value."""
+    def set(self, name: str, value: float, *, callbacks: bool = True) -> float:
+        """Set a value (raises ParamError and keeps the old one if refused by the checks or the guard);
+        returns the stored value. callbacks False: neither guard nor on_change runs (the vehicle recording a
+        value it set itself)."""
         v = self.check(name, value)
         changed = v != self._values[name]
+        if changed and callbacks and name in self._guards:
+            self._guards[name](name, v)
         self._values[name] = v
-        if changed and name in self._callbacks:
+        if changed and callbacks and name in self._callbacks:
             self._callbacks[name](name, v)
         return v
 
@@ -219,6 +234,10 @@ class ParamService:
             self._queue_index(self.table.index(name))  # the value now held: new, or old if refused
             return True
         return False
+
+    def announce(self, name: str) -> None:
+        """Send the parameter's current value (a change the vehicle made itself) at the next pending()."""
+        self._queue_index(self.table.index(name))
 
     def pending(self) -> list:
         """Up to max_per_step PARAM_VALUE messages due now."""

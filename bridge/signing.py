@@ -8,6 +8,8 @@ Keys (32 bytes, a secret shared with the ground station):
   * ``key_from_env()``: PHONEPILOT_MAVLINK_KEY holds 64 hex digits.
   * ``key_from_passphrase(text)``: sha256 of the UTF-8 text, the key MAVProxy's ``signing setup <passphrase>``
     makes, so one passphrase gives the same key here and in MAVProxy.
+  * ``key_from_file_or_env(path)``: what the command-line tools use: the file if a path is given, else the
+    environment variable, else None (unsigned).
 Key material never appears in a repr, str, log record or exception message: ``SigningKey`` shows only an
 8-hex-digit fingerprint (sha256 of a label and the key: it reveals nothing about the key but tells two ends
 whether they hold the same one). Bad key material -> ``SigningError`` naming the source, never the content.
@@ -25,7 +27,8 @@ component) a timestamp must exceed the last one accepted; a stream not seen befo
 timestamp is at most ``new_stream_window_s`` behind our own (the spec's one minute). Unsigned messages are
 rejected except the ids in ``allow_unsigned`` (HEARTBEAT and RADIO_STATUS: discovery and radio feedback, as
 the signing spec suggests); a signed message with a bad signature is rejected whatever its id.
-Counters: unsigned, bad_signature, replayed (rejections); accepted_signed, accepted_unsigned.
+Counters: unsigned, bad_signature, replayed (rejections); accepted_signed, accepted_unsigned (``counts()``
+gives them as a dict, ``rejection_text()`` as a line for a summary).
 """
 from __future__ import annotations
 
@@ -141,6 +144,14 @@ def key_from_env(name: str = KEY_ENV, environ: Mapping[str, str] | None = None) 
     return key_from_hex(text, f"environment variable {name}")
 
 
+def key_from_file_or_env(path: str | os.PathLike | None, name: str = KEY_ENV,
+                         environ: Mapping[str, str] | None = None) -> SigningKey | None:
+    """The key in file ``path`` if given (load_key_file), else in environment variable ``name``, else None."""
+    if path:
+        return load_key_file(path)
+    return key_from_env(name, environ)
+
+
 def unix_to_ticks(t_unix_s: float) -> int:
     """Signing timestamp [10 us since 2015-01-01 UTC] of a Unix time [s] (0 before 2015)."""
     return max(0, int((t_unix_s - EPOCH_2015_UNIX_S) * TICKS_PER_S))
@@ -195,6 +206,17 @@ class MessageSigner:
     @property
     def rejected(self) -> int:
         return self.unsigned + self.bad_signature + self.replayed
+
+    def counts(self) -> dict[str, int | str]:
+        """The counters, and the key's fingerprint (``key``), for a run's summary."""
+        return {"key": self._key.fingerprint, "unsigned": self.unsigned, "bad_signature": self.bad_signature,
+                "replayed": self.replayed, "accepted_signed": self.accepted_signed,
+                "accepted_unsigned": self.accepted_unsigned}
+
+    def rejection_text(self) -> str:
+        """E.g. 'rejected 3 (unsigned 1, bad signature 1, replayed 1)'."""
+        return (f"rejected {self.rejected} (unsigned {self.unsigned}, bad signature {self.bad_signature}, "
+                f"replayed {self.replayed})")
 
     @property
     def timestamp(self) -> int:

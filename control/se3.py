@@ -33,6 +33,14 @@ class PositionGains:
     """Per-axis clamp of e_x [m] so a raw step does not demand an extreme tilt."""
     feedback_derivatives: bool = True
     """Use the derivative of the feedback force (from e_v and e_a) in Omega_c, not only the jerk."""
+    k_i: tuple[float, float, float] = tuple(0.5 * k for k in _DESIGN["position"]["k_x"])
+    """Integral gains [N/(m s)]: remove the slow position offset that a constant force error leaves (a tilt
+    error of the attitude estimate the autopilot flies on, a thrust-map error). 0.5 k_x puts the integrator's
+    zero at 0.5 rad/s, a fifth of the position loop's 2.6 rad/s bandwidth (stable: k_v k_x > m k_i)."""
+    integral_zone: float = 0.1
+    """An axis integrates only while its |e_x| is below this [m] (raw setpoint steps do not wind it up)."""
+    integral_limit: float = 1.0
+    """Bound of each axis's integral force |k_i int e_x| [N]."""
 
 
 @dataclass(frozen=True)
@@ -116,19 +124,44 @@ class PositionController:
         self.gains = gains
         self.k_x = np.array(gains.k_x)
         self.k_v = np.array(gains.k_v)
+        self.k_i = np.array(gains.k_i)
         self._tan_tilt = math.tan(gains.max_tilt)
+        self.f_int = np.zeros(3)  # the integral force k_i int e_x [N]
+        self._f_int_rate = np.zeros(3)  # its time derivative [N/s]
+        self._t_last: float | None = None
+
+    def reset_integral(self) -> None:
+        """Forget the integral (on the ground, before a take-off)."""
+        self.f_int = np.zeros(3)
+        self._f_int_rate = np.zeros(3)
+        self._t_last = None
+
+    def _integrate(self, t: float | None, e_raw: np.ndarray) -> None:
+        """Advance the integral force to time t [s]; a gap over 0.1 s or time going back restarts it at 0."""
+        if t is None or not self.k_i.any():
+            return
+        last, self._t_last = self._t_last, t
+        if last is None or not 0.0 <= t - last <= 0.1:
+            self.f_int = np.zeros(3)
+            return
+        inside = np.abs(e_raw) < self.gains.integral_zone
+        lim = self.gains.integral_limit
+        self.f_int = np.clip(self.f_int + np.where(inside, self.k_i * e_raw * (t - last), 0.0), -lim, lim)
+        self._f_int_rate = np.where(inside & (np.abs(self.f_int) < lim), self.k_i * e_raw, 0.0)
 
     def compute(self, p_w: np.ndarray, v_w: np.ndarray, R_wb: np.ndarray, d: FlatOutput,
-                a_w: np.ndarray | None = None) -> AttitudeCommand:
+                a_w: np.ndarray | None = None, t: float | None = None) -> AttitudeCommand:
         """State (p_w [m], v_w [m/s], R_wb) and desired flat output -> AttitudeCommand.
 
-        a_w: the vehicle's current acceleration [m/s^2] if known (for the feedback-derivative term)."""
+        a_w: the vehicle's current acceleration [m/s^2] if known (for the feedback-derivative term); t: the
+        state's time [s], which runs the integral term (None: no integration, the last integral force held)."""
         m, g = self.params.mass, GRAVITY
         e_max = self.gains.max_position_error
         e_raw = p_w - d.p_w
         e_x = np.clip(e_raw, -e_max, e_max)
         e_v = v_w - d.v_w
-        a_fb = -(self.k_x * e_x + self.k_v * e_v) / m
+        self._integrate(t, e_raw)
+        a_fb = -(self.k_x * e_x + self.k_v * e_v + self.f_int) / m
         a_cmd = d.a_w + a_fb
         # Bound the tilt: tan(tilt) = |a_h| / (g - a_z); keep a minimum upward thrust.
         a_z = a_cmd[2]
@@ -145,7 +178,7 @@ class PositionController:
         if self.gains.feedback_derivatives and not saturated:
             # the derivative of the feedback force, where no clamp holds it constant
             e_a = (a_w - d.a_w) if a_w is not None else np.zeros(3)
-            dfb = self.k_x * np.where(np.abs(e_raw) < e_max, e_v, 0.0) + self.k_v * e_a
+            dfb = self.k_x * np.where(np.abs(e_raw) < e_max, e_v, 0.0) + self.k_v * e_a + self._f_int_rate
             if z_clamped:
                 dfb[2] = 0.0
             dF = dF - dfb

@@ -1,7 +1,8 @@
 """The phone's onboard software in one step: estimate -> plan -> SE(3) position loop -> MAVLink.
 
 It owns a MAVLink endpoint on the phone side of the link and sends, at 200 Hz, SET_ATTITUDE_TARGET and its
-pose estimate (ATT_POS_MOCAP), which the autopilot fuses with its own gyro.
+pose estimate (ATT_POS_MOCAP), which the autopilot fuses with its own gyro. With ``signing`` (a
+bridge.signing.MessageSigner) both directions of that link are signed and checked (see bridge/signing.py).
 """
 from __future__ import annotations
 
@@ -32,12 +33,13 @@ class Phone:
     """The control side of the phone app (the estimator is passed in each step)."""
 
     def __init__(self, params: QuadrotorParams, mission, transport: Transport,
-                 gains: PositionGains = PositionGains(), pose_every: int = 4):
-        """pose_every: send the pose estimate every this many control steps (4: 50 Hz)."""
+                 gains: PositionGains = PositionGains(), pose_every: int = 4, signing=None):
+        """pose_every: send the pose estimate every this many control steps (4: 50 Hz); signing: a
+        bridge.signing.MessageSigner for the autopilot link (None: unsigned)."""
         self.params = params
         self.mission = mission
         self.controller = PositionController(params, gains)
-        self.endpoint = MavEndpoint(transport, PHONE_SYSTEM, PHONE_COMPONENT)
+        self.endpoint = MavEndpoint(transport, PHONE_SYSTEM, PHONE_COMPONENT, signing=signing)
         self.last_command: AttitudeCommand | None = None
         self.last_desired: FlatOutput | None = None
         self.pose_every = pose_every
@@ -53,10 +55,11 @@ class Phone:
             send_external_pose(self.endpoint, t, so3.rot_to_quat(est.R_wb), est.p_w)
         self._n_steps += 1
         if phase in ("ground", "done"):
+            self.controller.reset_integral()
             send_attitude_target(self.endpoint, t, so3.rot_to_quat(est.R_wb), np.zeros(3), 0.0)
             self.last_command = None
             return d, None, phase
-        cmd = self.controller.compute(est.p_w, est.v_w, est.R_wb, d, est.a_w)
+        cmd = self.controller.compute(est.p_w, est.v_w, est.R_wb, d, est.a_w, t)
         send_attitude_target(self.endpoint, t, so3.rot_to_quat(cmd.R_c), cmd.omega_c,
                              cmd.thrust / self.params.thrust_max)
         self.last_command = cmd

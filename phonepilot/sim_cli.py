@@ -3,6 +3,10 @@
 Prints the MAVLink and sensor addresses, runs until Ctrl-C (SIGINT or SIGTERM: the loop stops, render workers
 close, logs flush) or ``--duration`` seconds of sim time, then prints a one-line summary. Exit status 0, or 3
 when the vehicle crashed.
+
+Signing: ``--signing-key-file PATH`` (default: the key in $PHONEPILOT_MAVLINK_KEY, if set; else unsigned) signs
+the autopilot's link: what it sends is signed, what arrives unsigned (but HEARTBEAT and RADIO_STATUS), with
+another key or replayed is dropped and counted in the summary line. Only the key's fingerprint is printed.
 """
 from __future__ import annotations
 
@@ -36,14 +40,20 @@ def add_sim_parser(sub) -> None:
     s.add_argument("--speed", type=float, default=1.0, help="sim seconds per wall second (default 1.0)")
     s.add_argument("--tlog", metavar="PATH", help="write a .tlog of the MAVLink link")
     s.add_argument("--truth", metavar="PATH", help="write the true state at 200 Hz (text: t p v q_wxyz)")
+    s.add_argument("--signing-key-file", metavar="PATH",
+                   help="sign the autopilot link with this key (64 hex digits or 32 bytes, mode 600; default: "
+                        "$PHONEPILOT_MAVLINK_KEY if set, else unsigned)")
     s.add_argument("--quiet", action="store_true", help="print the addresses only")
 
 
 def main_sim(a: argparse.Namespace) -> int:
     """Run the sim for parsed arguments; returns the exit status."""
+    from bridge.signing import MessageSigner, key_from_file_or_env
     from sim.realtime import RealtimeError, RealtimeOptions, RealtimeSim
     if a.duration is not None and not a.duration > 0:
         raise RealtimeError(f"--duration must be > 0 s, got {a.duration}")
+    key = key_from_file_or_env(a.signing_key_file)
+    signer = None if key is None else MessageSigner(key)
     options = RealtimeOptions(room=a.room, camera=a.camera, seed=a.seed, speed=a.speed,
                               mavlink_port=a.mavlink_port, sensor_port=a.sensor_port, truth_path=a.truth,
                               tlog_path=a.tlog)
@@ -51,7 +61,7 @@ def main_sim(a: argparse.Namespace) -> int:
     # process reacts, and closes them); Ctrl-C is therefore ignored while they start.
     previous = {s: signal.signal(s, signal.SIG_IGN) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        sim = RealtimeSim(options, partial(sensor_rng, a.seed))
+        sim = RealtimeSim(options, partial(sensor_rng, a.seed), signer=signer)
     except BaseException:
         for s, h in previous.items():
             signal.signal(s, h)
@@ -62,7 +72,8 @@ def main_sim(a: argparse.Namespace) -> int:
         mh, mp = sim.mavlink_address
         sh, sp = sim.sensor_address
         print(f"phonepilot sim: MAVLink udp:{mh}:{mp} (autopilot system 1 component 1), sensors tcp:{sh}:{sp}, "
-              f"room {a.room}, camera {a.camera}; Ctrl-C stops", flush=True)
+              f"room {a.room}, camera {a.camera}"
+              f"{'' if key is None else f', signed (key {key.fingerprint})'}; Ctrl-C stops", flush=True)
         result = sim.run(a.duration)
     finally:
         for s, h in previous.items():
@@ -74,6 +85,7 @@ def main_sim(a: argparse.Namespace) -> int:
               f"{st.overruns} overruns, CPU (loop) {100 * st.busy_s / max(st.wall_s, 1e-9):.0f} %, "
               f"IMU sent {result.sensor['imu_sent']}, frames sent {result.sensor['frames_sent']} dropped "
               f"{result.sensor['frames_dropped']}, MAVLink received {result.mavlink['received']}"
+              + ("" if signer is None else f", {signer.rejection_text()}")
               + (f"; CRASHED: {result.crash_reason}" if result.crashed else ""), flush=True)
     elif result.crashed:
         print(f"phonepilot sim: CRASHED: {result.crash_reason}", file=sys.stderr)

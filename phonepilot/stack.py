@@ -4,6 +4,13 @@ Starts ``phonepilot sim`` and, once it prints its addresses, ``phonepilot onboar
 processes (each its own process group, so a Ctrl-C here reaches them only through us); prints where a ground
 station connects; on Ctrl-C (or SIGTERM, or either child exiting) stops the onboard app first (SIGINT: it
 closes its backend), then the sim, waiting for each, and returns the first non-zero exit status.
+
+Signing: one key for the whole vehicle, ``--signing-key-file PATH`` (or $PHONEPILOT_MAVLINK_KEY), signs both
+links: ground station <-> onboard app and onboard app <-> sim autopilot. ``--autopilot-key-file PATH`` gives the
+autopilot link a key of its own (a ground station holding the vehicle key then cannot talk to the autopilot
+directly, nor replay onto it what it captured on the ground link). The keys are loaded here once, to fail early
+with a clear message; the children get the files' paths (or inherit the environment variable), never the key,
+and only the keys' fingerprints are printed.
 """
 from __future__ import annotations
 
@@ -32,6 +39,11 @@ def add_stack_parser(sub) -> None:
     s.add_argument("--tlog", metavar="PATH", help="the onboard app writes a .tlog of the GCS link here")
     s.add_argument("--stats", metavar="PATH", help="the onboard app writes its loop summary (JSON) here")
     s.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: Ctrl-C)")
+    s.add_argument("--signing-key-file", metavar="PATH",
+                   help="the vehicle's MAVLink signing key, for both links (64 hex digits or 32 bytes, mode 600; "
+                        "default: $PHONEPILOT_MAVLINK_KEY if set, else unsigned)")
+    s.add_argument("--autopilot-key-file", metavar="PATH",
+                   help="a separate key for the onboard <-> autopilot link (default: the vehicle's key)")
 
 
 class _Child:
@@ -73,10 +85,31 @@ class _Child:
         return p.returncode if p.returncode is not None else -9
 
 
+def _key_args(a) -> tuple[list[str], list[str], str]:
+    """(sim arguments, onboard arguments, a line saying which keys sign what): key file paths only."""
+    from bridge.signing import KEY_ENV, key_from_file_or_env, load_key_file
+    key = key_from_file_or_env(a.signing_key_file)  # raises SigningError (names the source) before any child
+    ap_key = load_key_file(a.autopilot_key_file) if a.autopilot_key_file else key
+    sim, onboard = [], []
+    if a.signing_key_file:
+        path = os.path.abspath(a.signing_key_file)
+        onboard += ["--signing-key-file", path]
+        sim += [] if a.autopilot_key_file else ["--signing-key-file", path]
+    if a.autopilot_key_file:
+        path = os.path.abspath(a.autopilot_key_file)
+        onboard += ["--autopilot-key-file", path]
+        sim += ["--signing-key-file", path]
+    source = "" if a.signing_key_file or key is None else f" (from ${KEY_ENV})"
+    text = (f"GCS link {'unsigned' if key is None else 'signed, key ' + key.fingerprint + source}; autopilot link "
+            f"{'unsigned' if ap_key is None else 'signed, key ' + ap_key.fingerprint}")
+    return sim, onboard, text
+
+
 def main_stack(a) -> int:
     py = [sys.executable, "-m", "phonepilot"]
+    sim_keys, onboard_keys, key_text = _key_args(a)
     sim_argv = py + ["sim", "--room", a.room, "--camera", a.camera, "--seed", str(a.seed), "--mavlink-port",
-                     str(a.mavlink_port), "--sensor-port", str(a.sensor_port)]
+                     str(a.mavlink_port), "--sensor-port", str(a.sensor_port)] + sim_keys
     if a.truth:
         sim_argv += ["--truth", a.truth]
     stop = threading.Event()
@@ -90,6 +123,7 @@ def main_stack(a) -> int:
             return _finish(children, 2, "the sim did not start")
         ob_argv = py + ["onboard", "--sensor-port", str(a.sensor_port), "--autopilot-port", str(a.mavlink_port),
                         "--gcs-port", str(a.gcs_port), "--gcs-host", a.gcs_host, "--estimator", a.estimator]
+        ob_argv += onboard_keys
         for flag, v in (("--tlog", a.tlog), ("--stats", a.stats)):
             if v:
                 ob_argv += [flag, v]
@@ -100,6 +134,7 @@ def main_stack(a) -> int:
         print(f"phonepilot stack: connect a ground station to udp:{a.gcs_host}:{a.gcs_port} (e.g. QGroundControl "
               f"comm link UDP, server {a.gcs_host}:{a.gcs_port}; MAVSDK udpout://{a.gcs_host}:{a.gcs_port}); "
               f"Ctrl-C stops", flush=True)
+        print(f"phonepilot stack: {key_text}", flush=True)
         end = None if a.duration is None else time.monotonic() + a.duration
         while not stop.is_set() and (end is None or time.monotonic() < end):
             if any(c.proc.poll() is not None for c in children):

@@ -8,13 +8,17 @@ setpoint_timeout_s -> level attitude, a controlled descent on the autopilot's ow
 disarm once landed (sim/failsafe_land.py). ``events`` collects status texts (failsafe start, landed) for a
 telemetry layer to send; ``on_message(msg)``, if set, sees every received message that is not a setpoint or a
 pose (commands, for instance).
+
+Signing (``signing``, a bridge.signing.MessageSigner): everything the autopilot sends is signed, and what it
+receives unsigned (but HEARTBEAT and RADIO_STATUS), signed with another key, or replayed is dropped before it
+can act, and counted by the signer (``endpoint.signing.counts()``).
 """
 from __future__ import annotations
 
 import math
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
@@ -28,6 +32,9 @@ from control.se3 import AttitudeController, AttitudeGains
 from sim.attitude_estimator import AttitudeEstimator, AttitudeEstimatorOptions
 from sim.failsafe_land import FailsafeLander, FailsafeLandOptions, VerticalEstimator
 from sim.imu import ImuModel, ImuOptions
+
+if TYPE_CHECKING:
+    from bridge.signing import MessageSigner
 
 
 @dataclass(frozen=True)
@@ -63,10 +70,12 @@ class Autopilot:
     """Steps at ``rate_hz``: poll MAVLink, read the IMU, estimate attitude, run the moment law, mix."""
 
     def __init__(self, params: QuadrotorParams, transport: Transport, rng_imu: np.random.Generator,
-                 options: AutopilotOptions = AutopilotOptions(), R0_wb: np.ndarray | None = None):
+                 options: AutopilotOptions = AutopilotOptions(), R0_wb: np.ndarray | None = None,
+                 signing: "MessageSigner | None" = None):
+        """signing: sign this link and check what arrives (None: unsigned)."""
         self.params = params
         self.options = options
-        self.endpoint = MavEndpoint(transport, AUTOPILOT_SYSTEM, AUTOPILOT_COMPONENT)
+        self.endpoint = MavEndpoint(transport, AUTOPILOT_SYSTEM, AUTOPILOT_COMPONENT, signing=signing)
         self.imu = ImuModel(options.imu, rng_imu)
         self.dt = 1.0 / options.rate_hz
         self.attitude = AttitudeController(params, options.attitude_gains)

@@ -13,7 +13,9 @@ sim clock is ``step index / physics_hz``, slowed or sped by ``speed`` (1.0 = rea
 
 MAVLink 2 over UDP (bridge/udp.py): the autopilot (system 1, component 1) binds mavlink_host:mavlink_port
 (default 127.0.0.1:14580) and sends its telemetry (sim/autopilot_telemetry.py) to every address it has heard from
-in the last 10 s, i.e. to whoever sends it setpoints. Optional: a .tlog of the link, MAVLink signing.
+in the last 10 s, i.e. to whoever sends it setpoints. Optional: a .tlog of the link; MAVLink signing (``signer``,
+a bridge.signing.MessageSigner): the autopilot signs what it sends and drops what arrives unsigned (HEARTBEAT
+and RADIO_STATUS excepted), wrong-key or replayed; the counts are in the result's ``mavlink["signing"]``.
 
 Sensors: a SensorServer (sim/sensor_link.py) on sensor_host:sensor_port (default 127.0.0.1:14590).
 
@@ -286,9 +288,7 @@ class RealtimeSim:
         self.vehicle = Vehicle(self.client, self.params, p0, o.yaw0, self.dt, True)
         self.udp = UdpTransport(bind=(o.mavlink_host, o.mavlink_port))
         self.autopilot = Autopilot(self.params, self.udp, rng_for("autopilot_imu"), autopilot_options,
-                                   R0_wb=self.vehicle.state.R_wb)
-        if signer is not None:
-            self.autopilot.endpoint.enable_signing(signer)
+                                   R0_wb=self.vehicle.state.R_wb, signing=signer)
         if o.tlog_path:
             from bridge.tlog import TlogWriter
             self.tlog = TlogWriter(o.tlog_path, mode="overwrite")
@@ -398,10 +398,12 @@ class RealtimeSim:
         st.wall_s += end - wall0
         if self._truth_file is not None:
             self._truth_file.flush()
+        signing = self.autopilot.endpoint.signing
         return RealtimeResult(self.t, end - wall0, self.crashed, self.crash_reason, st, self.sensors.stats(),
                               {"received": self.autopilot.endpoint.received,
                                "bad_packets": self.autopilot.endpoint.bad_packets, "sent": self.telemetry.sent,
-                               "clients": [f"{h}:{p}" for h, p in self.udp.clients]})
+                               "clients": [f"{h}:{p}" for h, p in self.udp.clients],
+                               "signing": None if signing is None else signing.counts()})
 
     # --- one physics step ------------------------------------------------------------------------------------
     def _step(self) -> bool:

@@ -64,7 +64,7 @@ def test_mavsdk_flies_a_mission_through_the_server():
             act.set_takeoff_altitude(1.5)
             assert st.server.params.get("MIS_TAKEOFF_ALT") == pytest.approx(1.5)
             assert act.get_takeoff_altitude() == pytest.approx(1.5)
-            assert par.get_param_int("PP_CAM_RATE") == 30  # INT32, bytewise on the wire
+            assert par.get_param_int("PP_ESTIMATOR") == 0  # INT32, bytewise on the wire
 
             act.arm()
             assert _until(lambda: tel.armed())

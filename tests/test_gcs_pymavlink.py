@@ -117,8 +117,8 @@ def test_param_list_read_set_round_trip(link):
         got[m.param_id] = m
     assert set(got) == set(st.server.params.names)
     assert all(m.param_count == len(st.server.params) for m in got.values())
-    cam = got["PP_CAM_RATE"]
-    assert cam.param_type == MAV.MAV_PARAM_TYPE_INT32 and decode_wire(ParamType.INT32, cam.param_value) == 30
+    est = got["PP_ESTIMATOR"]
+    assert est.param_type == MAV.MAV_PARAM_TYPE_INT32 and decode_wire(ParamType.INT32, est.param_value) == 0
     assert got["MIS_TAKEOFF_ALT"].param_value == pytest.approx(1.0)
     gcs.mav.param_request_read_send(1, 1, b"MPC_XY_CRUISE", -1)
     assert gcs.wait("PARAM_VALUE").param_value == pytest.approx(0.5)
@@ -129,10 +129,10 @@ def test_param_list_read_set_round_trip(link):
     gcs.mav.param_set_send(1, 1, b"MIS_TAKEOFF_ALT", 1.5, MAV.MAV_PARAM_TYPE_REAL32)
     m = gcs.wait("PARAM_VALUE", cond=lambda m: m.param_id == "MIS_TAKEOFF_ALT")
     assert m.param_value == pytest.approx(1.5) and st.server.params.get("MIS_TAKEOFF_ALT") == pytest.approx(1.5)
-    wire = struct.unpack("<f", struct.pack("<i", 60))[0]
-    gcs.mav.param_set_send(1, 1, b"PP_CAM_RATE", wire, MAV.MAV_PARAM_TYPE_INT32)
-    m = gcs.wait("PARAM_VALUE", cond=lambda m: m.param_id == "PP_CAM_RATE")
-    assert decode_wire(ParamType.INT32, m.param_value) == 60 and st.server.params.get("PP_CAM_RATE") == 60
+    wire = struct.unpack("<f", struct.pack("<i", 1))[0]
+    gcs.mav.param_set_send(1, 1, b"PP_ESTIMATOR", wire, MAV.MAV_PARAM_TYPE_INT32)
+    m = gcs.wait("PARAM_VALUE", cond=lambda m: m.param_id == "PP_ESTIMATOR")
+    assert decode_wire(ParamType.INT32, m.param_value) == 1 and st.server.params.get("PP_ESTIMATOR") == 1
     # the take-off altitude parameter is what a NaN param7 take-off uses
     gcs.command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, 1)
     assert gcs.command(MAV.MAV_CMD_NAV_TAKEOFF, *[float("nan")] * 7) == MAV.MAV_RESULT_ACCEPTED

@@ -2,7 +2,9 @@
 by a pymavlink ground station: arm, take off to 1 m, hover (the reported position against the sim's truth),
 a 3-waypoint minimum-snap mission, land, disarm, and its GCS .tlog read back; by MAVSDK: the same with a figure-8
 mission; the sim and the onboard app started separately: the onboard app killed in a hover, the autopilot's
-failsafe lands and disarms. Plus the plans and the vehicle's mode logic without processes."""
+failsafe lands and disarms; the stack with a signing key: PP_ESTIMATOR switched on the ground, a signed take-off,
+forged setpoints counted by the sim. Plus the plans and the vehicle's mode logic without processes."""
+import contextlib
 import math
 import os
 import re
@@ -129,8 +131,11 @@ def _free_port(kind=socket.SOCK_DGRAM) -> int:
 
 
 class Gcs:
-    def __init__(self, port: int):
+    def __init__(self, port: int, key=None):
+        """key: a bridge.signing.SigningKey to sign with (pymavlink's signing; it then checks what it gets)."""
         self.c = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=255, source_component=190)
+        if key is not None:
+            self.c.setup_signing(key.secret, sign_outgoing=True, link_id=1)
         self.positions: list = []  # LOCAL_POSITION_NED (time_boot_ms, x, y, z)
         self.reached: list[int] = []
         self.heartbeats: list = []
@@ -204,15 +209,23 @@ def _tlog_kinds(path) -> set[str]:
 
 @pytest.fixture
 def stack(tmp_path):
+    with _running_stack(tmp_path) as s:
+        yield s[0], s[1], s[2], s[3], s[4]
+
+
+@contextlib.contextmanager
+def _running_stack(tmp_path, extra=(), env=None):
+    """`phonepilot stack` on free ports (extra: more arguments), until the GCS line; yields (GCS port, truth
+    path, tmp_path, output lines, process, sim MAVLink port); Ctrl-C (then SIGKILL) at the end."""
     ports = {"--gcs-port": _free_port(), "--mavlink-port": _free_port(),
              "--sensor-port": _free_port(socket.SOCK_STREAM)}
     truth = tmp_path / "truth.txt"
     argv = [sys.executable, "-m", "phonepilot", "stack", "--camera", "landmarks", "--truth", str(truth),
-            "--stats", str(tmp_path / "stats.json"), "--tlog", str(tmp_path / "gcs.tlog")]
+            "--stats", str(tmp_path / "stats.json"), "--tlog", str(tmp_path / "gcs.tlog"), *extra]
     for k, v in ports.items():
         argv += [k, str(v)]
     proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            start_new_session=True)
+                            start_new_session=True, env=env)
     lines: list[str] = []
     ready = threading.Event()
 
@@ -224,7 +237,7 @@ def stack(tmp_path):
     threading.Thread(target=read, daemon=True).start()
     try:
         assert ready.wait(60.0), "".join(lines)
-        yield ports["--gcs-port"], truth, tmp_path, lines, proc
+        yield ports["--gcs-port"], truth, tmp_path, lines, proc, ports["--mavlink-port"]
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGINT)  # Ctrl-C at the terminal: the stack's own group
@@ -299,6 +312,77 @@ def test_stack_flight_with_pymavlink(stack):
     assert stats["failsafe"] == "" and stats["gcs_handler_errors"] == 0 and stats["anchors"] > 50, stats
     print("".join(lines[-8:]))
     print(json.dumps(stats, indent=1))
+
+
+def test_signed_stack_switches_estimator_and_takes_off(tmp_path):
+    """`phonepilot stack --signing-key-file` (one key, both links; the environment's key cleared): the ground
+    station signs; PP_ESTIMATOR reads 1 (--estimator ekf), set to 0 on the ground the smoother takes over; forged
+    setpoints to the sim's autopilot (unsigned, wrong key) are dropped and counted in the sim's summary; arm and
+    take off to 1 m (the truth); the autopilot's replies all verified by the phone; the key never printed."""
+    from bridge.attitude_link import send_attitude_target
+    from bridge.codec import MavEndpoint
+    from bridge.params import ParamType, decode_wire, encode_wire
+    from bridge.signing import KEY_ENV, MessageSigner, key_from_passphrase
+    from bridge.udp import UdpTransport
+    key, wrong = key_from_passphrase("phonepilot stack test"), key_from_passphrase("another vehicle")
+    keyfile = tmp_path / "vehicle.key"
+    keyfile.write_text(key.secret.hex())
+    keyfile.chmod(0o600)
+    env = {k: v for k, v in os.environ.items() if k != KEY_ENV}
+    with _running_stack(tmp_path, ["--signing-key-file", str(keyfile), "--estimator", "ekf"], env) as s:
+        port, truth, tmp, lines, proc, sim_port = s
+        gcs = Gcs(port, key)
+        gcs.wait("HEARTBEAT", 10.0, lambda m: m.get_srcSystem() == 1)
+
+        def estimator(cond=lambda v: True):
+            m = gcs.wait("PARAM_VALUE", 5.0, lambda m: m.param_id == "PP_ESTIMATOR"
+                         and cond(decode_wire(ParamType.INT32, m.param_value)))
+            return decode_wire(ParamType.INT32, m.param_value)
+        gcs.c.mav.param_request_read_send(1, 1, b"PP_ESTIMATOR", -1)
+        assert estimator() == 1
+        gcs.c.mav.param_set_send(1, 1, b"PP_ESTIMATOR", encode_wire(ParamType.INT32, 0), MAV.MAV_PARAM_TYPE_INT32)
+        assert estimator(lambda v: v == 0) == 0
+        gcs.wait("STATUSTEXT", 30.0, lambda m: "estimator smoother running" in m.text)
+
+        plain = MavEndpoint(UdpTransport(peer=("127.0.0.1", sim_port)), 1, 191)
+        forger = MavEndpoint(UdpTransport(peer=("127.0.0.1", sim_port)), 1, 191, signing=MessageSigner(wrong))
+        for k in range(20):
+            send_attitude_target(plain, 0.01 * k, [1.0, 0, 0, 0], [0, 0, 0], 1.0)
+            if k < 10:
+                send_attitude_target(forger, 0.01 * k, [1.0, 0, 0, 0], [0, 0, 0], 1.0)
+        plain.transport.close()
+        forger.transport.close()
+
+        deadline = time.monotonic() + 20.0
+        while gcs.command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, 1) != MAV.MAV_RESULT_ACCEPTED:
+            assert time.monotonic() < deadline, gcs.texts
+            time.sleep(0.5)
+        assert gcs.command(MAV.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 1.0) == MAV.MAV_RESULT_ACCEPTED
+        gcs.mode(AUTO_LOITER, 15.0)
+        gcs.positions.clear()
+        t_hover = time.monotonic()
+        while time.monotonic() - t_hover < 1.5:
+            gcs.wait("LOCAL_POSITION_NED", 2.0)
+        assert gcs.c.mav.signing.badsig_count == 0 and gcs.c.mav.signing.goodsig_count > 50
+        gcs.c.close()
+        time.sleep(1.2)  # the truth file is flushed once a second
+        t_true, p_true = _truth(truth)
+        os.killpg(proc.pid, signal.SIGINT)
+        assert proc.wait(30.0) == 0, "".join(lines[-20:])
+    out = "".join(lines)
+    hover = p_true[t_true > t_true[-1] - 1.0]
+    assert np.allclose(np.median(hover, axis=0), [0.0, 0.0, -1.0], atol=0.05), np.median(hover, axis=0)
+    assert np.median([p[3] for p in gcs.positions]) == pytest.approx(-1.0, abs=0.05)
+    assert out.count(f"signed, key {key.fingerprint}") == 2 and f"signed (key {key.fingerprint})" in out
+    assert "rejected 30 (unsigned 20, bad signature 10, replayed 0)" in out, out[-3000:]
+    assert key.secret.hex() not in out.lower()
+    import json
+    stats = json.loads((tmp / "stats.json").read_text())
+    ap, gl = stats["autopilot_link"], stats["gcs_link"]
+    assert ap["key"] == gl["key"] == key.fingerprint
+    assert (ap["unsigned"], ap["bad_signature"], ap["replayed"]) == (0, 0, 0) and ap["accepted_signed"] > 500
+    assert gl["unsigned"] == gl["bad_signature"] == 0 and gl["accepted_signed"] > 10
+    assert stats["estimator"] == "smoother" and stats["estimator_switches"] == 1 and stats["failsafe"] == ""
 
 
 def _figure8(n: int = 8, length: float = 1.6, width: float = 0.8, z: float = -1.0) -> np.ndarray:

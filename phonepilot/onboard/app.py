@@ -15,6 +15,18 @@ messages are drained (its STATUSTEXTs forwarded to the GCS).
 Parameters served beyond bridge/gcs_server.py default_params (live, range checked): position gains PP_KX_XY,
 PP_KX_Z [N/m], PP_KV_XY, PP_KV_Z [N s/m], PP_MAX_TILT [deg]; failsafe PP_FS_BLIND [s], PP_FS_SIGMA [m],
 PP_FS_SPEED [m/s], PP_FS_HOLD [s]. MPC_XY_CRUISE is the missions' peak speed, MPC_LAND_SPEED the landing's.
+PP_ESTIMATOR (0 smoother, 1 EKF) is the estimator running, from ``estimator`` at the start. Setting it disarmed on
+the ground starts a VIO backend with the other estimator (in a thread: a backend takes seconds to start, the loop
+keeps its rate), from the current position on the floor; the new one takes over once it is up (STATUSTEXT
+"estimator ... running"), and arming is refused until then; a backend that fails to start leaves the old one, and
+the parameter goes back (announced). Setting it while armed or in the air, or during a switch, is refused: the
+old value is kept and reported (PARAM_VALUE and a STATUSTEXT, as for an out-of-range value).
+
+Signing (bridge/signing.py): ``signer`` signs the GCS link, ``autopilot_signer`` the autopilot link (the phone
+signs its setpoints and poses and checks the autopilot's replies: unsigned ones other than HEARTBEAT and
+RADIO_STATUS, wrong-key and replayed ones are dropped and counted, in the summary's ``autopilot_link``). The
+command line gives both links one key (the vehicle's) unless --autopilot-key-file names another for the
+autopilot link.
 """
 from __future__ import annotations
 
@@ -23,6 +35,7 @@ import math
 import signal
 import socket
 import sys
+import threading
 import time
 from collections import deque
 from dataclasses import dataclass, replace
@@ -30,8 +43,9 @@ from pathlib import Path
 
 import numpy as np
 
+from bridge.attitude_link import AUTOPILOT_COMPONENT, AUTOPILOT_SYSTEM
 from bridge.gcs_server import GcsOptions, GcsServer, default_params
-from bridge.params import ParamSpec, ParamTable, ParamType
+from bridge.params import ParamError, ParamSpec, ParamTable, ParamType
 from bridge.udp import UdpTransport
 from control import so3
 from control.params import QuadrotorParams
@@ -50,6 +64,12 @@ from phonepilot.onboard.cli import DEFAULT_GCS_PORT
 
 class OnboardError(ValueError):
     """Bad onboard options, or a sim that cannot be reached (says which)."""
+
+
+ESTIMATOR_VALUES = ("smoother", "ekf")
+"""PP_ESTIMATOR's values: the estimator at each index."""
+AUTOPILOT_SILENT_S = 2.0
+"""Nothing accepted from the autopilot for this long: the link is down (no arming) [s]."""
 
 
 @dataclass(frozen=True)
@@ -106,6 +126,45 @@ def _onboard_params(gains: PositionGains, fs: FailsafeOptions) -> list[ParamSpec
     ]
 
 
+class BackendSwitch:
+    """A new VIO backend being started in a thread by ``make()`` (VioBackend's constructor waits seconds for its
+    child). ``done`` once it is up (``backend``) or failed (``error``); ``cancel`` closes whatever it made."""
+
+    def __init__(self, estimator: str, initial: NavEstimate, make):
+        self.estimator, self.initial = estimator, initial
+        self.backend: VioBackend | None = None
+        self.error = ""
+        self._lock = threading.Lock()
+        self._cancelled = False
+        self._thread = threading.Thread(target=self._run, args=(make,), name="phonepilot-vio-switch", daemon=True)
+        self._thread.start()
+
+    def _run(self, make) -> None:
+        try:
+            backend = make()
+        except Exception as e:  # noqa: BLE001 - reported to the loop, which keeps the old backend
+            self.error = f"{type(e).__name__}: {e}"[:150]
+            return
+        with self._lock:
+            if not self._cancelled:
+                self.backend = backend
+                return
+        backend.close()
+
+    @property
+    def done(self) -> bool:
+        return not self._thread.is_alive()
+
+    def cancel(self, timeout_s: float = 10.0) -> None:
+        """Close the new backend (now, or when it comes up); wait up to timeout_s for the thread."""
+        with self._lock:
+            self._cancelled = True
+            backend, self.backend = self.backend, None
+        if backend is not None:
+            backend.close()
+        self._thread.join(timeout_s)
+
+
 def _connect(host: str, port: int, timeout_s: float) -> SensorClient:
     deadline = time.monotonic() + timeout_s
     while True:
@@ -126,22 +185,29 @@ def _percentiles(v, scale: float = 1.0) -> dict:
 
 class OnboardApp:
     """Build with options (connects to the sim, starts the backend, binds the GCS port); :meth:`run` blocks
-    until :meth:`stop`; :meth:`close`. ``signer``: a bridge.signing.MessageSigner for the GCS link."""
+    until :meth:`stop`; :meth:`close`. ``signer`` / ``autopilot_signer``: bridge.signing.MessageSigner for the
+    GCS link / the autopilot link (None: unsigned; one signer per link)."""
 
-    def __init__(self, options: OnboardOptions = OnboardOptions(), signer=None):
+    def __init__(self, options: OnboardOptions = OnboardOptions(), signer=None, autopilot_signer=None):
         self.options = o = options
         self._stop = False
         self.backend = self.sensors = self.gcs_transport = self.ap_transport = self.tlog = None
+        self._switch: BackendSwitch | None = None
+        self._retired: list[threading.Thread] = []
+        if signer is not None and signer is autopilot_signer:
+            raise OnboardError("the GCS link and the autopilot link need a MessageSigner each (the same key is fine)")
         try:
-            self._build(signer)
+            self._build(signer, autopilot_signer)
         except BaseException:
             self.close()
             raise
 
-    def _build(self, signer) -> None:
+    def _build(self, signer, autopilot_signer) -> None:
         from sim.camera import CameraModel
         from sim.world import ROOMS, flight_box
         o = self.options
+        if o.estimator not in ESTIMATOR_VALUES:
+            raise OnboardError(f"estimator {o.estimator!r}: one of {', '.join(ESTIMATOR_VALUES)}")
         self.sensors = _connect(o.sensor_host, o.sensor_port, o.connect_timeout_s)
         deadline = time.monotonic() + o.connect_timeout_s
         self._early: list = []
@@ -175,13 +241,16 @@ class OnboardApp:
         R0 = so3.from_euler_zyx(0.0, 0.0, o.yaw0)
         self.initial = NavEstimate(0.0, R0, self.pad_p.copy(), np.zeros(3))
         fs = FailsafeOptions()
+        self.failsafe_options = fs
+        self.camera_model, self.images = model, cam["kind"] == "render"
+        self.frames_in_flight = min(o.max_frames_in_flight, 2) if self.images else o.max_frames_in_flight
+        self.estimator = o.estimator
+        """The estimator running (PP_ESTIMATOR)."""
+        self.backend_imu = 0  # IMU samples sent to the current backend
         previous = {s: signal.signal(s, signal.SIG_IGN) for s in (signal.SIGINT, signal.SIGTERM)} \
             if _main_thread() else {}
         try:  # the child inherits an ignored SIGINT while it starts (Ctrl-C reaches the whole group)
-            self.backend = VioBackend(BackendConfig(o.estimator, model, cam["kind"] == "render", self.initial,
-                                                    self.calibration, fs),
-                                      min(o.max_frames_in_flight, 2) if cam["kind"] == "render"
-                                      else o.max_frames_in_flight)
+            self.backend = self._make_backend(o.estimator, self.initial)
         finally:
             for s, h in previous.items():
                 signal.signal(s, h)
@@ -190,12 +259,15 @@ class OnboardApp:
         table: ParamTable = default_params()
         for spec_ in _onboard_params(self.gains, fs):
             table.add(spec_, self._on_param)
+        table.set("PP_ESTIMATOR", ESTIMATOR_VALUES.index(o.estimator))
+        table.on_change("PP_ESTIMATOR", self._on_estimator, guard=self._estimator_guard)
         self.params = table
-        self.failsafe_options = fs
         self.vehicle = OnboardVehicle(table, fence_lo, fence_hi, self.pad_p, o.yaw0,
                                       on_takeoff=self._on_takeoff)
+        self.vehicle.autopilot_ok = False  # until the autopilot is heard
+        self.wall_autopilot_rx = -math.inf
         self.ap_transport = UdpTransport(peer=(o.autopilot_host, o.autopilot_port))
-        self.phone = Phone(self.params_q, self.vehicle.plan, self.ap_transport, self.gains)
+        self.phone = Phone(self.params_q, self.vehicle.plan, self.ap_transport, self.gains, signing=autopilot_signer)
         self.gcs_transport = UdpTransport(bind=(o.gcs_host, o.gcs_port), peer=o.gcs_peer)
         self.gcs = GcsServer(self.vehicle, self.gcs_transport, GcsOptions(), params=table,
                              status=self.vehicle.status, signing=signer)
@@ -211,7 +283,7 @@ class OnboardApp:
         self.wall_last_imu = time.monotonic()
         self.stats = {"control_steps": 0, "missed_periods": 0, "startup_backlog": 0, "anchors": 0,
                       "anchors_refused": 0, "front_resets": 0, "frames_forwarded": 0, "sensor_errors": 0,
-                      "autopilot_status": 0}
+                      "autopilot_status": 0, "estimator_switches": 0}
         maxlen = None if o.record_timing else 100_000
         self.periods: deque[float] = deque(maxlen=maxlen)
         self.step_ms: deque[float] = deque(maxlen=maxlen)
@@ -240,6 +312,55 @@ class OnboardApp:
             self.vehicle.failsafe_options = self.failsafe_options
             self.backend.set_failsafe(self.failsafe_options)
 
+    # ------------------------------------------------------------------ PP_ESTIMATOR
+    def _make_backend(self, estimator: str, initial: NavEstimate) -> VioBackend:
+        """A VIO backend running ``estimator`` from ``initial`` (blocks until its process is up)."""
+        return VioBackend(BackendConfig(estimator, self.camera_model, self.images, initial, self.calibration,
+                                        self.failsafe_options), self.frames_in_flight)
+
+    def _estimator_guard(self, name: str, value: float) -> None:
+        if self._switch is not None:
+            raise ParamError(f"{name}: the switch to {self._switch.estimator} is still starting")
+        if not self.vehicle.idle:
+            raise ParamError(f"{name}: land and disarm to change the estimator")
+
+    def _on_estimator(self, name: str, value: float) -> None:
+        estimator = ESTIMATOR_VALUES[int(value)]
+        if estimator == self.estimator:
+            return
+        e = self.vehicle.est  # on the floor: start the new estimator where the old one left the vehicle
+        yaw = float(so3.euler_zyx(e.R_wb)[2])
+        initial = NavEstimate(0.0, so3.from_euler_zyx(0.0, 0.0, yaw),
+                              np.array([e.p_w[0], e.p_w[1], GROUND_Z], float), np.zeros(3))
+        self._switch = BackendSwitch(estimator, initial, lambda: self._make_backend(estimator, initial))
+        self.vehicle.status.push(f"estimator: starting {estimator}")
+
+    def _poll_switch(self) -> None:
+        sw = self._switch
+        if sw is None or not sw.done:
+            return
+        self._switch = None
+        if sw.backend is None:
+            self.params.set("PP_ESTIMATOR", ESTIMATOR_VALUES.index(self.estimator), callbacks=False)
+            self.gcs.param_service.announce("PP_ESTIMATOR")
+            self.vehicle.status.push(f"estimator {sw.estimator} failed to start, {self.estimator} kept: "
+                                     f"{sw.error}"[:200], 3)
+            return
+        old, self.backend = self.backend, sw.backend
+        retire = threading.Thread(target=old.close, name="phonepilot-vio-close", daemon=True)
+        retire.start()
+        self._retired.append(retire)
+        self.backend.set_failsafe(self.failsafe_options)  # changes made while it started
+        self.estimator = sw.estimator
+        self.initial = sw.initial
+        self.front = PreintegrationFront()
+        self.latest_anchor = None
+        self.frames_forwarding = False  # the next take-off starts the new backend
+        self.backend_imu = 0
+        self.backend_stats = {}
+        self.stats["estimator_switches"] += 1
+        self.vehicle.status.push(f"estimator {sw.estimator} running")
+
     def _on_takeoff(self, t_start: float) -> None:
         if not self.frames_forwarding:
             self.backend.start(t_start)
@@ -264,6 +385,7 @@ class OnboardApp:
                 if last_step is not None:
                     self.periods.append(t0 - last_step)
                 last_step = t0
+            self._poll_switch()
             now = time.monotonic()
             self._health(now)
             self.gcs.step(now)
@@ -285,10 +407,12 @@ class OnboardApp:
                 batch.append((r.t_capture, r.accel_b, r.gyro_b))
             elif isinstance(r, (FeatureRecord, ImageRecord)) and self.frames_forwarding:
                 self.backend.send_imu(batch)
+                self.backend_imu += len(batch)
                 batch = []
                 if self.backend.send_frame(r):
                     self.stats["frames_forwarded"] += 1
         self.backend.send_imu(batch)
+        self.backend_imu += len(batch)
         self.stats["sensor_errors"] = self.sensors.errors
         return imu
 
@@ -356,10 +480,17 @@ class OnboardApp:
         if v.sensors_ok and not ok:
             v.status.push("phone sensors lost", 2)
         v.sensors_ok = ok
-        v.estimator_ready = self.backend.alive and self.n_imu >= int(self.imu_rate_hz)
+        v.estimator_ready = (self.backend.alive and self._switch is None
+                             and self.backend_imu >= int(self.imu_rate_hz))
+        v.autopilot_ok = now - self.wall_autopilot_rx < AUTOPILOT_SILENT_S
 
     def _autopilot_messages(self) -> None:
-        for m in self.phone.endpoint.poll():
+        msgs = self.phone.endpoint.poll()  # signed link: only what the key signed, fresh (and HEARTBEATs)
+        signed = self.phone.endpoint.signing is not None
+        if any(m.get_srcSystem() == AUTOPILOT_SYSTEM and m.get_srcComponent() == AUTOPILOT_COMPONENT
+               and (m.get_signed() or not signed) for m in msgs):
+            self.wall_autopilot_rx = time.monotonic()  # the autopilot is there (on a signed link: signing)
+        for m in msgs:
             if m.get_type() == "STATUSTEXT":
                 text = f"autopilot: {m.text}"
                 self.vehicle.status.push(text[:200], m.severity)
@@ -369,7 +500,8 @@ class OnboardApp:
     # ------------------------------------------------------------------ reporting
     def summary(self) -> dict:
         """Loop health: control periods [ms] (p50, p99, max), |period - 1/imu rate| jitter, missed periods, CPU of
-        this process [%], the backend's own numbers, link counters."""
+        this process [%], the backend's own numbers, link counters (``gcs_link``, ``autopilot_link``: the signing
+        counts, bridge/signing.py MessageSigner.counts, or None when unsigned)."""
         if self.backend is not None and self.backend.alive:
             self.backend.request_stats()
             deadline = time.monotonic() + 2.0
@@ -389,11 +521,20 @@ class OnboardApp:
                 "jitter_ms": _percentiles(np.abs(np.asarray(self.periods) - period) if self.periods else [], 1e3),
                 "step_ms": _percentiles(self.step_ms), **self.stats,
                 "frames_dropped": self.backend.frames_dropped if self.backend else 0,
-                "backend": self.backend_stats, "gcs_handler_errors": self.gcs.handler_errors,
-                "gcs_bad_packets": self.gcs.ep.bad_packets, "failsafe": self.vehicle.failsafe_reason}
+                "backend": self.backend_stats, "estimator": self.estimator,
+                "gcs_handler_errors": self.gcs.handler_errors, "gcs_bad_packets": self.gcs.ep.bad_packets,
+                "autopilot_bad_packets": self.phone.endpoint.bad_packets,
+                "gcs_link": _signing_counts(self.gcs.ep), "autopilot_link": _signing_counts(self.phone.endpoint),
+                "failsafe": self.vehicle.failsafe_reason}
 
     def close(self) -> None:
-        """Stop the backend, close sockets and the tlog (idempotent)."""
+        """Stop the backend (and one still starting), close sockets and the tlog (idempotent)."""
+        if self._switch is not None:
+            self._switch.cancel()
+            self._switch = None
+        for t in self._retired:
+            t.join(10.0)
+        self._retired = []
         for name in ("backend", "sensors", "gcs_transport", "ap_transport", "tlog"):
             obj = getattr(self, name, None)
             if obj is not None:
@@ -410,16 +551,33 @@ class OnboardApp:
         self.close()
 
 
+def _signing_counts(ep) -> dict | None:
+    return None if ep.signing is None else ep.signing.counts()
+
+
 def _main_thread() -> bool:
     import threading
     return threading.current_thread() is threading.main_thread()
 
 
 # ---------------------------------------------------------------------- CLI (parser: phonepilot/onboard/cli.py)
-def _signer(a):
-    from bridge.signing import MessageSigner, key_from_env, load_key_file
-    key = load_key_file(a.signing_key_file) if a.signing_key_file else key_from_env()
-    return None if key is None else MessageSigner(key)
+GCS_LINK_ID, AUTOPILOT_LINK_ID = 0, 1
+"""Our signing link ids (unique per link of system 1)."""
+
+
+def _signers(a):
+    """(GCS link signer, autopilot link signer) from --signing-key-file / $PHONEPILOT_MAVLINK_KEY (the vehicle's
+    key, both links) and --autopilot-key-file (the autopilot link's own key); None where unsigned."""
+    from bridge.signing import MessageSigner, SigningOptions, key_from_file_or_env, load_key_file
+    key = key_from_file_or_env(a.signing_key_file)
+    ap_key = load_key_file(a.autopilot_key_file) if getattr(a, "autopilot_key_file", None) else key
+    gcs = None if key is None else MessageSigner(key, SigningOptions(link_id=GCS_LINK_ID))
+    ap = None if ap_key is None else MessageSigner(ap_key, SigningOptions(link_id=AUTOPILOT_LINK_ID))
+    return gcs, ap
+
+
+def _signed_text(name: str, signer) -> str:
+    return f", {name} signed (key {signer.key_fingerprint})" if signer is not None else f", {name} unsigned"
 
 
 def main_onboard(a) -> int:
@@ -433,16 +591,17 @@ def main_onboard(a) -> int:
     options = OnboardOptions(sensor_port=a.sensor_port, autopilot_port=a.autopilot_port, gcs_host=a.gcs_host,
                              gcs_port=a.gcs_port, gcs_peer=peer, estimator=a.estimator, room=a.room,
                              imu_calibration=a.imu_calibration, tlog_path=a.tlog)
-    signer = _signer(a)
+    signer, ap_signer = _signers(a)
     try:
-        app = OnboardApp(options, signer)
+        app = OnboardApp(options, signer, ap_signer)
     except socket.error as e:
         raise OnboardError(f"cannot bind the GCS port {a.gcs_host}:{a.gcs_port}: {e}") from None
     previous = {s: signal.signal(s, lambda *_: app.stop()) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         h, p = app.gcs_address
         print(f"phonepilot onboard: ground stations udp:{h}:{p} (system 1), room {app.room}, estimator "
-              f"{a.estimator}{', signed' if signer else ''}; Ctrl-C stops", flush=True)
+              f"{a.estimator}{_signed_text('GCS link', signer)}{_signed_text('autopilot link', ap_signer)}; "
+              f"Ctrl-C stops", flush=True)
         summary = app.run(a.duration)
     finally:
         for s, h in previous.items():
@@ -455,5 +614,7 @@ def main_onboard(a) -> int:
         print(f"phonepilot onboard: {summary['control_steps']} control steps, period p50 {pm['p50'] or 0:.2f} ms "
               f"p99 {pm['p99'] or 0:.2f} ms, jitter p99 {jm['p99'] or 0:.2f} ms, missed {summary['missed_periods']}, "
               f"CPU {summary['cpu_percent']:.0f} % (VIO {summary['backend_cpu_percent'] or 0:.0f} %)"
+              + ("" if ap_signer is None else f"; autopilot link {ap_signer.rejection_text()}")
+              + ("" if signer is None else f"; GCS link {signer.rejection_text()}")
               + (f"; FAILSAFE: {summary['failsafe']}" if summary["failsafe"] else ""), flush=True)
     return 0

@@ -20,7 +20,11 @@ def add_onboard_parser(sub) -> None:
     s.add_argument("--imu-calibration", default="sim", metavar="{sim,none,PATH}")
     s.add_argument("--tlog", metavar="PATH", help="write a .tlog of the GCS link")
     s.add_argument("--signing-key-file", metavar="PATH",
-                   help="sign the GCS link with this key (default: $PHONEPILOT_MAVLINK_KEY if set, else unsigned)")
+                   help="the vehicle's signing key: signs the GCS link and the autopilot link (default: "
+                        "$PHONEPILOT_MAVLINK_KEY if set, else unsigned)")
+    s.add_argument("--autopilot-key-file", metavar="PATH",
+                   help="a separate key for the autopilot link (the sim's --signing-key-file; default: the "
+                        "vehicle's key)")
     s.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: Ctrl-C)")
     s.add_argument("--stats", metavar="PATH", help="write the loop summary (JSON) here at the end")
     s.add_argument("--quiet", action="store_true")

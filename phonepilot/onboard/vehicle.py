@@ -6,7 +6,9 @@ AUTO.MISSION flies the uploaded waypoints by minimum snap from the current hover
 MISSION_ITEM_REACHED from the planned times), then AUTO.LOITER; AUTO.LAND descends, and on the floor the vehicle
 disarms after COM_DISARM_LAND seconds (then POSCTL). An experiment (MAV_CMD_PHONEPILOT_EXPERIMENT) flies as
 AUTO.MISSION and lands. POSCTL or AUTO.LOITER in the air: hover at the current setpoint. A diverged estimator:
-hold, then land (phonepilot/failsafe.py hold_and_land), and no new flight until restart.
+hold, then land (phonepilot/failsafe.py hold_and_land), and no new flight until restart. Arming needs the phone's
+sensors, a ready estimator and a live autopilot link (``autopilot_ok``: the app clears it while nothing accepted
+has come from the autopilot for a while: the link is down, or the two ends hold different signing keys).
 
 All methods run on the app's loop thread and return at once. Times are the sim clock of the phone IMU [s].
 """
@@ -68,6 +70,8 @@ class OnboardVehicle:
         self.sensors_ok = False
         self.estimator_ready = False
         """Enough IMU seen on the pad for the static start, and the backend alive."""
+        self.autopilot_ok = True
+        """Messages from the autopilot arrive (set by the app; True: not monitored)."""
         self.estimator_started = False
         self._t_landed: float | None = None
         self._t_armed = 0.0
@@ -92,6 +96,11 @@ class OnboardVehicle:
 
     def _airborne(self) -> bool:
         return self.landed != MAV.MAV_LANDED_STATE_ON_GROUND
+
+    @property
+    def idle(self) -> bool:
+        """Disarmed on the ground: what reconfiguring the estimator needs."""
+        return not self.armed and not self._airborne()
 
     def _can_fly(self) -> CommandResult | None:
         if self.failsafe_reason:
@@ -119,9 +128,10 @@ class OnboardVehicle:
     def telemetry(self) -> VehicleTelemetry:
         e = self.est
         ok_pos = self.sensors_ok and not self.failsafe_reason
+        ap = self.autopilot_ok
         health = VehicleHealth(gyro=self.sensors_ok, accel=self.sensors_ok, mag=True, position=ok_pos,
-                               attitude_control=True, position_control=ok_pos,
-                               motors=True, prearm=ok_pos and self.estimator_ready)
+                               attitude_control=ap, position_control=ok_pos,
+                               motors=ap, prearm=ok_pos and self.estimator_ready and ap)
         return VehicleTelemetry(self.t, np.asarray(e.p_w, float), np.asarray(e.v_w, float),
                                 so3.rot_to_quat(e.R_wb), self.omega_b.copy(), self.armed, self.landed, self.mode,
                                 health, self.mission_current, self.mission_reached)
@@ -135,6 +145,8 @@ class OnboardVehicle:
             return denied(f"arm: estimator failsafe: {self.failsafe_reason}"[:200])
         if not (self.sensors_ok and self.estimator_ready):
             return denied("arm: estimator not ready (sensors or VIO backend)")
+        if not self.autopilot_ok:
+            return denied("arm: no messages from the autopilot (link down or signing key mismatch)")
         self.armed = True
         self._t_landed = None
         self._t_armed = self.t
