@@ -416,6 +416,8 @@ class GcsServer:
                 (MAV.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS, h.motors), (MAV.MAV_SYS_STATUS_PREARM_CHECK, h.prearm)]
         if self.options.position_as_gps:
             bits.append((MAV.MAV_SYS_STATUS_SENSOR_GPS, h.position))
+        if h.geofence is not None:
+            bits.append((MAV.MAV_SYS_STATUS_GEOFENCE, h.geofence))
         present = 0
         healthy = 0
         for bit, ok in bits:

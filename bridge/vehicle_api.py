@@ -37,7 +37,8 @@ class Experiment(IntEnum):
 class VehicleHealth:
     """What works, for SYS_STATUS's health bits (True = present, enabled and healthy). ``position`` is the
     phone's VIO estimate (VISION_POSITION bit; also GPS bit if the server option says so); ``prearm`` that the
-    vehicle would arm now (PREARM_CHECK bit)."""
+    vehicle would arm now (PREARM_CHECK bit); ``geofence`` None: the vehicle has no fence (GEOFENCE bit absent),
+    True inside it, False outside (a breach: ground stations such as MAVProxy say so)."""
 
     gyro: bool = True
     accel: bool = True
@@ -47,6 +48,7 @@ class VehicleHealth:
     position_control: bool = True
     motors: bool = True
     prearm: bool = True
+    geofence: bool | None = None
 
 
 @dataclass(frozen=True)

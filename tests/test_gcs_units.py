@@ -364,3 +364,28 @@ def test_legacy_mission_item_float_upload_and_download_and_count_restart():
     assert out[0].get_type() == "MISSION_ITEM" and (out[0].x, out[0].y) == pytest.approx((0.75, -0.25))
     out = deliver(gcs.mav.mission_request_list_encode(1, 1, MAV.MAV_MISSION_TYPE_RALLY))
     assert out[0].get_type() == "MISSION_ACK" and out[0].type == MAV.MAV_MISSION_UNSUPPORTED
+
+
+class _Fenced(FakeVehicle):
+    inside: bool | None = True
+
+    def telemetry(self):
+        from dataclasses import replace
+        from bridge.vehicle_api import VehicleHealth
+        return replace(super().telemetry(), health=VehicleHealth(geofence=self.inside))
+
+
+def test_sys_status_geofence_bit_present_only_with_a_fence_and_healthy_only_inside():
+    bit = MAV.MAV_SYS_STATUS_GEOFENCE
+    for inside, present, healthy in ((None, 0, 0), (True, bit, bit), (False, bit, 0)):
+        veh = _Fenced()
+        veh.inside = inside
+        gcs, _, srv = _server_pair(veh)
+        msgs = []
+        for k in range(400):  # 2 s of the server's clock: SYS_STATUS streams at its default rate
+            srv.step(0.005 * k)
+            msgs += [m for m in gcs.poll() if m.get_type() == "SYS_STATUS"]
+        assert msgs, "no SYS_STATUS"
+        m = msgs[-1]
+        assert (m.onboard_control_sensors_present & bit, m.onboard_control_sensors_enabled & bit,
+                m.onboard_control_sensors_health & bit) == (present, present, healthy)

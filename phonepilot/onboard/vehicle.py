@@ -124,6 +124,12 @@ class OnboardVehicle:
             self.on_takeoff(t_start)
         return t_start
 
+    def _inside_fence(self, p_w) -> bool:
+        """The estimate inside the room's flight box, horizontally and below its ceiling (the pad, below the
+        box's floor, is inside)."""
+        lo, hi = self.fence_lo, self.fence_hi
+        return bool(lo[0] <= p_w[0] <= hi[0] and lo[1] <= p_w[1] <= hi[1] and p_w[2] >= lo[2])
+
     # ------------------------------------------------------------------ Vehicle protocol
     def telemetry(self) -> VehicleTelemetry:
         e = self.est
@@ -131,7 +137,8 @@ class OnboardVehicle:
         ap = self.autopilot_ok
         health = VehicleHealth(gyro=self.sensors_ok, accel=self.sensors_ok, mag=True, position=ok_pos,
                                attitude_control=ap, position_control=ok_pos,
-                               motors=ap, prearm=ok_pos and self.estimator_ready and ap)
+                               motors=ap, prearm=ok_pos and self.estimator_ready and ap,
+                               geofence=self._inside_fence(e.p_w))
         return VehicleTelemetry(self.t, np.asarray(e.p_w, float), np.asarray(e.v_w, float),
                                 so3.rot_to_quat(e.R_wb), self.omega_b.copy(), self.armed, self.landed, self.mode,
                                 health, self.mission_current, self.mission_reached)
