@@ -563,6 +563,28 @@ class Smoother:
             return gtsam_unstable.ProjectionFactorPPPCal3_S2(m, self._pix_noise, X(k), E_KEY, L(j), self._K)
         return gtsam.GenericProjectionFactorCal3_S2(m, self._pix_noise, X(k), L(j), self._K, self._body_P_cam)
 
+    # ------------------------------------------------------------------------------------------ the map
+    def map_points(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The points the smoother knows, for display: (ids (N,) int64, p_w (N, 3) [m] world, observed (N,) bool).
+
+        The window's landmarks at their newest estimates (observed: it got a factor in the newest keyframe) and
+        the persistent map's points not in use by one of them (never observed). A re-identified landmark carries
+        its map point's id, so a point keeps its id across returns. Read-only: copies, no state changes."""
+        now = self._kf_t.get(self._i)
+        ids, pts, seen = [], [], []
+        for j, p in self._lm_p.items():
+            mid = self._lm_meta.get(j, {}).get("mid")
+            ids.append(j if mid is None else mid)
+            pts.append(p)
+            seen.append(self._lm_t.get(j) == now)
+        live = set(ids)
+        for mid, mp in self.map.points.items():
+            if mid not in live:  # a map point bound to a window landmark is shown at the landmark's estimate
+                ids.append(mid)
+                pts.append(mp.p_w)
+                seen.append(False)
+        return (np.array(ids, np.int64), np.array(pts, float).reshape(-1, 3), np.array(seen, bool))
+
     # ------------------------------------------------------------------------------------- calibration
     def calibration(self) -> CalibrationEstimate:
         """The current T_bc and t_d estimates with their marginal sigmas (as of the last keyframe update; sigmas

@@ -38,6 +38,8 @@ def add_stack_parser(sub) -> None:
     s.add_argument("--truth", metavar="PATH", help="the sim writes the true state here")
     s.add_argument("--tlog", metavar="PATH", help="the onboard app writes a .tlog of the GCS link here")
     s.add_argument("--stats", metavar="PATH", help="the onboard app writes its loop summary (JSON) here")
+    s.add_argument("--rerun", metavar="PATH_OR_URL", help="the onboard app's live view: an .rrd path or a rerun "
+                                                          "viewer URL (rerun+http://HOST:PORT/proxy)")
     s.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: Ctrl-C)")
     s.add_argument("--signing-key-file", metavar="PATH",
                    help="the vehicle's MAVLink signing key, for both links (64 hex digits or 32 bytes, mode 600; "
@@ -124,7 +126,7 @@ def main_stack(a) -> int:
         ob_argv = py + ["onboard", "--sensor-port", str(a.sensor_port), "--autopilot-port", str(a.mavlink_port),
                         "--gcs-port", str(a.gcs_port), "--gcs-host", a.gcs_host, "--estimator", a.estimator]
         ob_argv += onboard_keys
-        for flag, v in (("--tlog", a.tlog), ("--stats", a.stats)):
+        for flag, v in (("--tlog", a.tlog), ("--stats", a.stats), ("--rerun", a.rerun)):
             if v:
                 ob_argv += [flag, v]
         onboard = _Child("onboard", ob_argv, "phonepilot onboard: ground stations")

@@ -322,8 +322,9 @@ def _drifted(data: dict, sigma_px: float, seed: int = 3) -> dict:
 
 def test_drifting_tracks_are_consistent_with_the_drift_model(noisy):
     """Landmark tracks with a 0.1 px per frame random walk added (the rendered camera's KLT drift is 0.07 px),
-    pad to 10 s: the white-noise filter reads the drift as motion and is overconfident (measured NEES 39, RMSE
-    9/17/35 mm), with ``track_drift_sigma`` at the walk's sigma it is consistent (NEES 1.5, 4/6/12 mm)."""
+    pad to 10 s: the white-noise filter reads the drift as motion and is overconfident (measured NEES 14, RMSE
+    7/8/24 mm), with ``track_drift_sigma`` at the walk's sigma it is near consistent (NEES 4.5, 5/10/9 mm).
+    (39 and 1.5 before the position loop's integral term changed the flight slightly.)"""
     data = _drifted(noisy, 0.1)
     res = {}
     for drift in (0.0, 0.1 / CAMERA.fx):
@@ -333,7 +334,7 @@ def test_drifting_tracks_are_consistent_with_the_drift_model(noisy):
         res[drift > 0] = (np.sqrt(np.mean(e ** 2, axis=0)), nees(e, P_w).mean())
         assert ekf.health["update_failures"] == 0
     print("white: RMSE", res[False][0], "NEES", res[False][1], "drift model: RMSE", res[True][0], "NEES", res[True][1])
-    assert res[False][1] > 15.0 and res[True][1] < 6.0, res
+    assert res[False][1] > 10.0 and res[True][1] < 6.0 and res[False][1] > 2.5 * res[True][1], res
     assert np.linalg.norm(res[True][0]) < 0.6 * np.linalg.norm(res[False][0]), res
 
 

@@ -209,7 +209,7 @@ def _tlog_kinds(path) -> set[str]:
 
 @pytest.fixture
 def stack(tmp_path):
-    with _running_stack(tmp_path) as s:
+    with _running_stack(tmp_path, extra=("--rerun", str(tmp_path / "live.rrd"))) as s:
         yield s[0], s[1], s[2], s[3], s[4]
 
 
@@ -312,6 +312,16 @@ def test_stack_flight_with_pymavlink(stack):
     assert stats["failsafe"] == "" and stats["gcs_handler_errors"] == 0 and stats["anchors"] > 50, stats
     print("".join(lines[-8:]))
     print(json.dumps(stats, indent=1))
+    # the live view (--rerun): every keyframe's pose, the camera, the path and the map, on the flown path
+    from tests.test_live_view import latest, read_rrd
+    rows = read_rrd(tmp / "live.rrd")
+    poses = np.array([v["Transform3D:translation"][0] for t, v in rows["/world/estimate"] if t is not None])
+    assert len(poses) >= 0.8 * stats["backend"]["keyframes"] > 40, (len(poses), stats["backend"])
+    assert np.min(np.linalg.norm(poses - [0.5, 0.5, -1.2], axis=1)) < 0.08  # the mission's second waypoint
+    assert any(k.startswith("/world/path/estimate/") for k in rows)
+    assert any(v.get("Pinhole:image_from_camera") is not None for _, v in rows["/world/estimate/camera"])
+    assert len(latest(rows["/world/map/current"], "Points3D:positions")) > 10
+    assert len(latest(rows["/world/map/past"], "Points3D:positions")) > 10
 
 
 def test_signed_stack_switches_estimator_and_takes_off(tmp_path):

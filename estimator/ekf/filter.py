@@ -211,6 +211,21 @@ class EkfVio:
         return NavEstimate(st.t, st.R_wb.copy(), st.p_w.copy(), st.v_w.copy(), st.b_a.copy(), st.b_g.copy(),
                            st.nav_covariance())
 
+    def map_points(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The SLAM features in the state, for display: (ids (N,) int64 track ids, p_w (N, 3) [m] world, observed
+        (N,) bool). A SLAM feature that is not seen in a frame leaves the state, so every one left was seen in the
+        newest frame (all observed; after a failed update, in the frame before). Read-only: no state changes."""
+        st = self.state
+        if st is None or not st.slam:
+            return np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0, bool)
+        ids = np.fromiter(st.slam, np.int64, len(st.slam))
+        f = np.array([x.f for x in st.slam.values()])
+        R_a = np.array([st.clones[x.anchor].R_wb for x in st.slam.values()])
+        p_a = np.array([st.clones[x.anchor].p_w for x in st.slam.values()])
+        u = np.c_[f[:, :2], np.ones(len(f))] / f[:, 2:3]  # anchor camera point (slam.anchored_point)
+        p_w = p_a + np.einsum("mij,mj->mi", R_a, st.p_bc + u @ st.R_bc.T)
+        return ids, p_w, np.ones(len(ids), bool)
+
     # ------------------------------------------------------------------------------------------ the update
     def _camera_update(self, cid: int, ids: list[int], xy: np.ndarray, W: np.ndarray) -> None:
         st, o = self.state, self.options

@@ -54,7 +54,7 @@ from estimator.front import FrontError, PreintegrationFront
 from estimator.types import ImuSample, NavEstimate
 from phonepilot.experiments import GROUND_Z
 from phonepilot.failsafe import FailsafeOptions
-from phonepilot.onboard.backend import BackendConfig, VioBackend
+from phonepilot.onboard.backend import BackendConfig, BackendError, VioBackend
 from phonepilot.onboard.vehicle import OnboardVehicle
 from phonepilot.phone import Phone, StateEstimate
 from sim.sensor_link import ClockRecord, FeatureRecord, ImageRecord, ImuRecord, SensorClient
@@ -103,6 +103,9 @@ class OnboardOptions:
     connect_timeout_s: float = 30.0
     """How long to wait for the sim's sensor link and HELLO [s] [30]."""
     tlog_path: str | None = None
+    rerun: str | None = None
+    """Live view of the VIO backend (phonepilot/onboard/live_view.py): an .rrd path or a rerun viewer URL
+    (rerun+http://HOST:PORT/proxy) [None: off]."""
     """Write a .tlog of the GCS link [None]."""
     record_timing: bool = False
     """Keep every control period (benchmarks) [False: the last 100 000]."""
@@ -191,6 +194,7 @@ class OnboardApp:
     def __init__(self, options: OnboardOptions = OnboardOptions(), signer=None, autopilot_signer=None):
         self.options = o = options
         self._stop = False
+        self._backends_made = 0  # live-view files: one per backend (an estimator switch starts a second one)
         self.backend = self.sensors = self.gcs_transport = self.ap_transport = self.tlog = None
         self._switch: BackendSwitch | None = None
         self._retired: list[threading.Thread] = []
@@ -315,8 +319,12 @@ class OnboardApp:
     # ------------------------------------------------------------------ PP_ESTIMATOR
     def _make_backend(self, estimator: str, initial: NavEstimate) -> VioBackend:
         """A VIO backend running ``estimator`` from ``initial`` (blocks until its process is up)."""
+        from phonepilot.onboard.live_view import numbered_target
+        target = numbered_target(self.options.rerun, self._backends_made) if self.options.rerun else None
+        self._backends_made += 1
         return VioBackend(BackendConfig(estimator, self.camera_model, self.images, initial, self.calibration,
-                                        self.failsafe_options), self.frames_in_flight)
+                                        self.failsafe_options, live_view=target, live_view_room=self.room),
+                          self.frames_in_flight)
 
     def _estimator_guard(self, name: str, value: float) -> None:
         if self._switch is not None:
@@ -590,12 +598,17 @@ def main_onboard(a) -> int:
             raise OnboardError(f"--gcs-peer {a.gcs_peer!r}: HOST:PORT") from None
     options = OnboardOptions(sensor_port=a.sensor_port, autopilot_port=a.autopilot_port, gcs_host=a.gcs_host,
                              gcs_port=a.gcs_port, gcs_peer=peer, estimator=a.estimator, room=a.room,
-                             imu_calibration=a.imu_calibration, tlog_path=a.tlog)
+                             imu_calibration=a.imu_calibration, tlog_path=a.tlog, rerun=a.rerun)
     signer, ap_signer = _signers(a)
+    if a.rerun:
+        from phonepilot.onboard.live_view import check_target
+        check_target(a.rerun)  # LiveViewError (a ValueError): "phonepilot: error: ..."
     try:
         app = OnboardApp(options, signer, ap_signer)
     except socket.error as e:
         raise OnboardError(f"cannot bind the GCS port {a.gcs_host}:{a.gcs_port}: {e}") from None
+    except BackendError as e:
+        raise OnboardError(str(e)) from None
     previous = {s: signal.signal(s, lambda *_: app.stop()) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         h, p = app.gcs_address

@@ -11,7 +11,13 @@ Pipe messages (plain ``multiprocessing`` pipes, written by the calling thread: n
   parent -> child: ("imu", [(t, accel_b, gyro_b), ...]) raw samples (the source applies the IMU calibration); ("frame", record) a sim/sensor_link.py FeatureRecord or ImageRecord; ("start", t) the take-off
   time [s]; ("failsafe", FailsafeOptions); ("stats",); None to stop.
   child -> parent: ("ready",); ("anchor", NavEstimate) the static start, then each keyframe estimate;
-  ("diverged", reason); ("frame_done", frame_index, ms); ("stats", dict); ("error", traceback text).
+  ("diverged", reason); ("frame_done", frame_index, ms); ("stats", dict); ("error", traceback text, or the
+  reason a live view could not open).
+
+Live view (``BackendConfig.live_view``): the child logs each keyframe estimate, the path, the frustum and the
+estimator's map points to a rerun .rrd file or viewer (phonepilot/onboard/live_view.py); the control loop pays
+nothing for it. A target that cannot be opened fails the start (:class:`BackendError` says why); a logging
+failure later turns the view off (the flight goes on) and is reported in the stats' ``live_view``.
 """
 from __future__ import annotations
 
@@ -40,7 +46,11 @@ class BackendConfig:
     """estimator: smoother or ekf; camera_model: sim.camera.CameraModel; images: rendered frames (else landmark
     tracks); initial: estimator.types.NavEstimate on the pad (t ignored); imu_calibration: ImuCalibration or
     None; failsafe: the divergence thresholds; nice: added to the child's scheduling niceness (the estimator
-    yields the CPU to the 200 Hz control loop, as a phone's vision thread yields to its control thread) [5]."""
+    yields the CPU to the 200 Hz control loop, as a phone's vision thread yields to its control thread) [15];
+    live_view: a rerun target for the live view, a ``.rrd`` path (parent folders are made) or a viewer's gRPC
+    URL such as ``rerun+http://127.0.0.1:9876/proxy`` [None: off]; live_view_room: the simulator room whose
+    boxes the view draws (sim.world.ROOMS) [None: none]; live_view_options: a live_view.LiveViewOptions
+    [None: its defaults]."""
 
     estimator: str
     camera_model: object
@@ -49,6 +59,9 @@ class BackendConfig:
     imu_calibration: object = None
     failsafe: FailsafeOptions = FailsafeOptions()
     nice: int = 15
+    live_view: str | None = None
+    live_view_room: str | None = None
+    live_view_options: object = None
 
 
 def _make_source(c: BackendConfig):
@@ -56,6 +69,61 @@ def _make_source(c: BackendConfig):
     cls = SmootherStateSource if c.estimator == "smoother" else EkfStateSource
     return cls(c.initial, c.camera_model, start_time=math.inf, images=c.images, failsafe=c.failsafe,
                imu_calibration=c.imu_calibration)
+
+
+def _make_live_view(c: BackendConfig):
+    """The live view of the config (None when off); LiveViewError if its target cannot be opened."""
+    if not c.live_view:
+        return None
+    from phonepilot.onboard.live_view import LiveView, LiveViewError, LiveViewOptions, room_boxes
+    boxes = ()
+    if c.live_view_room:
+        try:
+            boxes = room_boxes(c.live_view_room)
+        except ValueError as e:  # sim.world.RoomError
+            raise LiveViewError(f"live view: {e}") from None
+    return LiveView(c.live_view, c.camera_model, boxes, c.live_view_options or LiveViewOptions())
+
+
+class _LiveViewTask:
+    """The live view in the child: each keyframe estimate with the estimator's map points (the smoother's or the
+    EKF's ``map_points``); its own wall time per keyframe; off after a failure (the flight goes on)."""
+
+    def __init__(self, view, src):
+        self.view = self._view = view  # while it is on; for its counters
+        est = getattr(src, "smoother", None) or getattr(src, "ekf", None)
+        self.map_points = getattr(est, "map_points", None)
+        self.ms: list[float] = []
+        self.logged = 0
+        self.error = ""
+
+    def keyframe(self, est) -> None:
+        if self.view is None:
+            return
+        t0 = time.perf_counter()
+        try:
+            self.view.log(est, self.map_points)
+            self.logged += 1
+        except Exception as e:  # noqa: BLE001 - the view is not worth the flight
+            self.error = f"{type(e).__name__}: {e}"
+            self.close()
+        self.ms.append(1e3 * (time.perf_counter() - t0))
+        if len(self.ms) > 2 * KEEP:
+            del self.ms[:-KEEP]
+
+    def stats(self) -> dict:
+        return {"on": self.view is not None, "keyframes": self.logged,
+                "map_logs": self._view.map_logs,
+                "ms_median": float(np.median(self.ms)) if self.ms else None,
+                "ms_p99": float(np.percentile(self.ms, 99)) if self.ms else None, "error": self.error}
+
+    def close(self) -> None:
+        view, self.view = self.view, None
+        if view is not None:
+            try:
+                view.close()
+            except Exception:  # noqa: BLE001
+                pass
 
 
 def _trim(src) -> None:
@@ -71,13 +139,32 @@ def _child_main(conn, config: BackendConfig) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the group: the parent stops us
     if config.nice > 0:
         os.nice(config.nice)
+    view = None
     try:
-        from estimator.types import ImuSample
+        from phonepilot.onboard.live_view import LiveViewError
+        try:  # first: a bad target fails at once; after os.nice: rerun's threads inherit the niceness
+            view = _make_live_view(config)
+        except LiveViewError as e:
+            conn.send(("error", str(e)))
+            return
         src = _make_source(config)
         conn.send(("ready",))
     except Exception:  # noqa: BLE001
+        if view is not None:
+            view.close()
         conn.send(("error", traceback.format_exc()))
         return
+    task = None if view is None else _LiveViewTask(view, src)
+    try:
+        _serve(conn, src, task)
+    finally:
+        if task is not None:
+            task.close()  # a normal stop: the .rrd gets its footer
+
+
+def _serve(conn, src, view: _LiveViewTask | None) -> None:
+    """The child's message loop (returns on None, a closed pipe or a dead parent)."""
+    from estimator.types import ImuSample
     parent = mp.parent_process()
     announced, diverged, n_est = False, None, 0
     frames = 0
@@ -113,6 +200,8 @@ def _child_main(conn, config: BackendConfig) -> None:
                     n_est += 1
                     conn.send(("anchor", src.vio_estimates[-1]))
                 conn.send(("frame_done", int(rec.frame_index), ms))
+                if view is not None and len(src.vio_estimates) > before:  # after the parent has its anchor
+                    view.keyframe(src.vio_estimates[-1])
                 _trim(src)
                 if len(frame_ms) > 2 * KEEP:
                     del frame_ms[:-KEEP]
@@ -129,6 +218,7 @@ def _child_main(conn, config: BackendConfig) -> None:
                                      "frame_ms_median": float(np.median(frame_ms)) if frame_ms else None,
                                      "frame_ms_p99": float(np.percentile(frame_ms, 99)) if frame_ms else None,
                                      "cpu_s": time.process_time(),
+                                     "live_view": None if view is None else view.stats(),
                                      "health": {k: v for k, v in dict(health).items()
                                                 if isinstance(v, (int, float, str, bool))}}))
     except (EOFError, OSError, BrokenPipeError):
@@ -154,6 +244,7 @@ class VioBackend:
         self.proc = ctx.Process(target=_child_main, args=(child, config), name="phonepilot-vio", daemon=True)
         self.proc.start()
         child.close()
+        self.live_view = bool(config.live_view)
         self.max_frames_in_flight = max_frames_in_flight
         self.in_flight = 0
         self.frames_sent = self.frames_dropped = 0
@@ -161,7 +252,13 @@ class VioBackend:
         if not self.conn.poll(start_timeout_s):
             self.close()
             raise BackendError(f"the VIO backend did not start within {start_timeout_s} s")
-        msg = self.conn.recv()
+        try:
+            msg = self.conn.recv()
+        except (EOFError, OSError):
+            self.proc.join(timeout=2.0)
+            code = self.proc.exitcode
+            self.close()
+            raise BackendError(f"the VIO backend exited while it started (exit code {code})") from None
         if msg[0] != "ready":
             self.close()
             raise BackendError(f"the VIO backend failed to start: {msg[1] if len(msg) > 1 else msg}")
@@ -221,13 +318,13 @@ class VioBackend:
         return out
 
     def close(self) -> None:
-        """Stop the child (idempotent)."""
+        """Stop the child (idempotent); with a live view it may take a few seconds more to close the stream."""
         if self.proc.is_alive():
             try:
                 self.conn.send(None)
             except Exception:  # noqa: BLE001
                 pass
-            self.proc.join(timeout=3.0)
+            self.proc.join(timeout=3.0 + (5.0 if self.live_view else 0.0))
         if self.proc.is_alive():
             self.proc.terminate()
             self.proc.join(timeout=2.0)
@@ -238,3 +335,39 @@ class VioBackend:
             self.conn.close()
         except OSError:
             pass
+
+
+def replay_recording(backend: VioBackend, imu, frames, takeoff_t: float, latency_s: float = 0.02,
+                     timeout_s: float = 120.0, realtime: bool = False) -> list[tuple]:
+    """Feed a recorded flight (phonepilot/vio_data.py ``fly``: imu [ImuSample], frames [FeatureFrame]) through a
+    backend as the onboard app would, for tests and benchmarks: the take-off time first, then each frame after
+    the IMU up to its capture + latency_s [s], never more than ``max_frames_in_flight`` frames ahead (none
+    dropped); realtime: each frame not before its time after the first (else as fast as the backend goes).
+    Waits until every frame is processed; returns the messages that came back."""
+    from sim.sensor_link import FeatureRecord
+    out: list[tuple] = []
+    deadline = time.monotonic() + timeout_s
+    wall0 = time.monotonic()
+
+    def wait(n: int) -> None:
+        while backend.in_flight > n:
+            if backend.error or time.monotonic() > deadline:
+                raise BackendError(backend.error or f"the backend did not keep up within {timeout_s} s")
+            out.extend(backend.poll())
+            time.sleep(0.0005)
+
+    backend.start(takeoff_t)
+    k = 0
+    for i, fr in enumerate(frames):
+        batch = []
+        while k < len(imu) and imu[k].t <= fr.t + latency_s:
+            batch.append((imu[k].t, imu[k].accel_b, imu[k].gyro_b))
+            k += 1
+        if realtime and frames:
+            time.sleep(max(0.0, wall0 + (fr.t - frames[0].t) - time.monotonic()))
+        backend.send_imu(batch)
+        wait(backend.max_frames_in_flight - 1)
+        backend.send_frame(FeatureRecord(fr.t, i, fr.track_ids, fr.uv, fr.descriptors))
+        out.extend(backend.poll())
+    wait(0)
+    return out

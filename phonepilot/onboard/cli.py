@@ -19,6 +19,9 @@ def add_onboard_parser(sub) -> None:
     s.add_argument("--room", choices=("grasp_lab", "ces_stage"), help="default: the sim's")
     s.add_argument("--imu-calibration", default="sim", metavar="{sim,none,PATH}")
     s.add_argument("--tlog", metavar="PATH", help="write a .tlog of the GCS link")
+    s.add_argument("--rerun", metavar="PATH_OR_URL",
+                   help="live view of the VIO (path, map points, camera): write this .rrd, or stream to a rerun "
+                        "viewer at rerun+http://HOST:PORT/proxy")
     s.add_argument("--signing-key-file", metavar="PATH",
                    help="the vehicle's signing key: signs the GCS link and the autopilot link (default: "
                         "$PHONEPILOT_MAVLINK_KEY if set, else unsigned)")
