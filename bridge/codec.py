@@ -3,6 +3,14 @@
 A ``MavEndpoint`` packs messages to bytes and parses received bytes back; malformed or corrupted bytes are
 counted and dropped, never raised into the caller's loop.
 
+Framing (hostile input): each datagram must hold whole MAVLink 1/2 packets back to back, the first at byte 0
+(as every UDP MAVLink sender writes them). The header alone says where a packet ends, so the datagram is split
+without scanning: bytes that do not start a packet (no 0xFD/0xFE magic where a packet must start), a packet
+cut short, a MAVLink 2 packet with unknown incompatibility flags, one whose CRC or length is wrong, or an
+unknown message id drop the rest of the datagram (or that packet) and count one ``bad_packets``, by reason in
+``drops`` ("junk", "truncated", "flags", "crc", "unknown"). The cost of a junk datagram is a few byte
+compares, whatever its length.
+
 Options: ``signing`` (bridge.signing.MessageSigner): sign what is sent, drop what arrives unsigned, badly
 signed or replayed (counted by the signer, not in ``bad_packets``); ``tap(data, outgoing)``: called with the
 bytes of every packet sent and of every accepted packet received (e.g. bridge.tlog.TlogWriter); a tap that
@@ -18,6 +26,7 @@ if TYPE_CHECKING:
     from bridge.signing import MessageSigner
 
 MAV = mavlink2
+DROP_REASONS = ("junk", "truncated", "flags", "crc", "unknown")
 Tap = Callable[[bytes, bool], None]  # (packet bytes, outgoing)
 
 
@@ -48,6 +57,8 @@ class MavEndpoint:
         self.tap = tap
         self.tap_errors = 0
         self.bad_packets = 0
+        """Packets (or junk stretches) dropped before they could be used: the sum of ``drops``."""
+        self.drops: dict[str, int] = {k: 0 for k in DROP_REASONS}
         self.received = 0
         if signing is not None:
             self.enable_signing(signing)
@@ -80,33 +91,71 @@ class MavEndpoint:
     def poll(self) -> list[mavlink2.MAVLink_message]:
         """Messages received since the last poll, in order; corrupt packets are dropped and counted.
 
-        Each datagram is parsed on its own, so a truncated or corrupt datagram cannot swallow the next one."""
+        Each datagram is parsed on its own, so a truncated or corrupt datagram cannot swallow the next one. The
+        sender of an accepted message becomes a client of a learning transport (bridge/udp.py ``confirm``);
+        with signing on, a sender of unsigned messages only (a HEARTBEAT: a ground station without the key
+        watching) is an untrusted client, which never takes the place of one that signs."""
         out = []
         confirm = getattr(self.transport, "confirm", None)  # transports that learn their clients (bridge/udp.py)
+        signing = self.signing
         for data in self.transport.read():
-            n_before = len(out)
-            try:
-                msgs = self._rx.parse_buffer(data) or []
-            except Exception:  # pymavlink raises on some malformed input even in robust mode
-                msgs = []
-                self.bad_packets += 1
-            if self._rx.buf_index < len(self._rx.buf):  # a partial packet left over: drop it
-                self.bad_packets += 1
-            self._reset_parser()
-            for m in msgs:
-                if m.get_type() == "BAD_DATA" or m.get_type().startswith("UNKNOWN"):
-                    self.bad_packets += 1
-                elif self.signing is None or self.signing.accept(m):
+            accepted = trusted = False
+            for m in self._decode_datagram(data):
+                if signing is None or signing.accept(m):
                     out.append(m)
+                    accepted = True
+                    trusted = trusted or signing is None or m.get_signed()
                     if self.tap is not None:
                         self._tap(bytes(m.get_msgbuf()), False)
-            if confirm is not None and len(out) > n_before and hasattr(data, "addr"):
-                confirm(data.addr)
+            if confirm is not None and accepted and hasattr(data, "addr"):
+                if trusted:
+                    confirm(data.addr)
+                else:
+                    confirm(data.addr, False)
         self.received += len(out)
         return out
 
-    def _reset_parser(self) -> None:
-        self._rx.buf = bytearray()
-        self._rx.buf_index = 0
-        self._rx.expected_length = mavlink2.HEADER_LEN_V1 + 2
-        self._rx.have_prefix_error = False
+    def _drop(self, reason: str) -> None:
+        self.drops[reason] += 1
+        self.bad_packets += 1
+
+    def _decode_datagram(self, data: bytes) -> list[mavlink2.MAVLink_message]:
+        """The packets of one datagram, decoded; what is bad is counted and dropped (see the module doc)."""
+        msgs = []
+        pos, n = 0, len(data)
+        if n == 0:
+            self._drop("junk")
+        while pos < n:
+            magic = data[pos]
+            if magic == mavlink2.PROTOCOL_MARKER_V2:
+                if pos + 3 > n:
+                    self._drop("truncated")
+                    break
+                flags = data[pos + 2]
+                if flags & ~mavlink2.MAVLINK_IFLAG_SIGNED:
+                    self._drop("flags")
+                    break
+                size = mavlink2.HEADER_LEN_V2 + 2 + data[pos + 1] + (
+                    mavlink2.MAVLINK_SIGNATURE_BLOCK_LEN if flags & mavlink2.MAVLINK_IFLAG_SIGNED else 0)
+            elif magic == mavlink2.PROTOCOL_MARKER_V1:
+                if pos + 2 > n:
+                    self._drop("truncated")
+                    break
+                size = mavlink2.HEADER_LEN_V1 + 2 + data[pos + 1]
+            else:
+                self._drop("junk")  # no packet starts here: the rest of the datagram is not MAVLink
+                break
+            if pos + size > n:
+                self._drop("truncated")
+                break
+            try:
+                m = self._rx.decode(bytearray(data[pos:pos + size]))
+            except Exception:  # MAVError (CRC, length), or anything pymavlink raises on a hostile packet
+                self._drop("crc")
+            else:
+                if isinstance(m, mavlink2.MAVLink_unknown) or m.get_type() == "BAD_DATA":
+                    self._drop("unknown")
+                else:
+                    msgs.append(m)
+            pos += size
+        return msgs

@@ -17,13 +17,22 @@ confirmation > 0 of the command just executed is answered with the same ACK with
   COMPONENT_ARM_DISARM   param1 1 arm / 0 disarm, param2 21196 force
   NAV_TAKEOFF            param7 altitude above home [m] (NaN: MIS_TAKEOFF_ALT); COMMAND_INT z in its frame
   NAV_LAND, DO_SET_MODE (param2 main, param3 sub; AUTO.MISSION starts the uploaded mission)
-  SET_MESSAGE_INTERVAL   param1 message id, param2 interval [us] (0 default, -1 off); GET_MESSAGE_INTERVAL
+  SET_MESSAGE_INTERVAL   param1 message id, param2 interval [us] (0 default, -1 off, at most max_interval_s);
+                         GET_MESSAGE_INTERVAL
   REQUEST_MESSAGE        param1 id: AUTOPILOT_VERSION, HOME_POSITION, or any streamed message
-  REQUEST_AUTOPILOT_CAPABILITIES, MISSION_START (param1 first, param2 last item)
+  REQUEST_AUTOPILOT_CAPABILITIES, MISSION_START (param1 first item: NaN or an integer >= 0; param2 last item:
+                         NaN, 0 or -1 for the last, else an integer >= param1)
   MAV_CMD_USER_1 = 31010 the phonepilot experiment (bridge/vehicle_api.py)
   anything else          MAV_RESULT_UNSUPPORTED
 Other messages: PARAM_* (bridge/params.py), MISSION_* (bridge/mission.py), PING requests answered; messages
 addressed to another system or component are ignored.
+
+Hostile input: a parameter that is NaN, infinite, huge or not the integer it must be is refused (DENIED and a
+STATUSTEXT; a NaN means "default" only where MAVLink says so: NAV_TAKEOFF's altitude, the experiment's speed),
+so no garbage value can arm, change mode, move the setpoint or silence a stream. Counters (``counters()``):
+the endpoint's ``bad_packets`` by reason (bridge/codec.py), the transport's ``oversized``, ``dropped_messages``
+(more arrived than ``max_messages_per_step`` a step could take, with a backlog of 4 steps' worth),
+``handler_errors`` (a message whose handling raised: dropped, the server goes on), ``commands_denied``.
 """
 from __future__ import annotations
 
@@ -39,8 +48,8 @@ from bridge.mission import (AMSL_FRAMES, LOCAL_FRAMES, RELATIVE_FRAMES, MissionO
                             Waypoint, WaypointCheck)
 from bridge.modes import AUTO_MISSION, ModeError, base_mode, mode_from_set_mode
 from bridge.params import ParamSpec, ParamTable, ParamService, ParamType
-from bridge.vehicle_api import (MAV_CMD_PHONEPILOT_EXPERIMENT, CommandResult, Experiment, StatusQueue,
-                                Vehicle, VehicleTelemetry, denied)
+from bridge.vehicle_api import (MAV_CMD_PHONEPILOT_EXPERIMENT, MAX_EXPERIMENT_SPEED, CommandResult, Experiment,
+                                StatusQueue, Vehicle, VehicleTelemetry, denied)
 from control.so3 import euler_zyx, quat_to_rot
 
 if TYPE_CHECKING:
@@ -81,7 +90,9 @@ class GcsOptions:
     max_rate_hz: fastest rate SET_MESSAGE_INTERVAL may ask; the per-step work bounds; position_as_gps: also
     set SYS_STATUS's GPS bit from the position health (our GLOBAL_POSITION_INT is the VIO position about the
     fixed home, and tools' "global position ok" checks look at that bit); command_dedup_s [s]: how long a
-    retransmitted command is recognised; uid: AUTOPILOT_VERSION.uid; mission: mission protocol timing."""
+    retransmitted command is recognised; max_interval_s [s]: the slowest rate SET_MESSAGE_INTERVAL may ask (a
+    longer one is refused: it would silence the stream); uid: AUTOPILOT_VERSION.uid; mission: mission protocol
+    timing."""
 
     system_id: int = 1
     component_id: int = MAV.MAV_COMP_ID_AUTOPILOT1
@@ -94,6 +105,7 @@ class GcsOptions:
     takeoff_param: str = "MIS_TAKEOFF_ALT"
     takeoff_alt_default_m: float = 1.0
     command_dedup_s: float = 3.0
+    max_interval_s: float = 100.0
     uid: int = 0x5050_494C_4F54_0001
     flight_sw_version: int = (0 << 24) | (1 << 16) | (0 << 8) | MAV.FIRMWARE_VERSION_TYPE_DEV
     mission: MissionOptions = field(default_factory=MissionOptions)
@@ -105,6 +117,11 @@ class _Stream:
     default_interval: float | None  # [s]; None: off by default
     interval: float | None
     next_due: float = 0.0
+
+
+def _index(v: float) -> bool:
+    """v is an integer >= 0 (within int32), as a float parameter naming an item or a choice."""
+    return math.isfinite(v) and 0 <= v < 2 ** 31 and v == int(v)
 
 
 def _i16(v: float) -> int:
@@ -136,6 +153,7 @@ class GcsServer:
         self.handler_errors = 0
         self.dropped_messages = 0
         self.commands_handled = 0
+        self.commands_denied = 0
         self.last_error = ""
         self._last_cmd: tuple | None = None  # (key, time, ack message)
         self._after: list = []  # messages to send after this step's ACKs (REQUEST_MESSAGE answers)
@@ -198,6 +216,18 @@ class GcsServer:
             self.ep.send(m)
         for st in self.status.pop(self.options.max_status_per_step):
             self._send_statustext(st.severity, st.text)
+
+    def counters(self) -> dict:
+        """What was dropped or refused, for a summary: messages received (accepted), bad packets (total and by
+        reason), oversized datagrams
+        (UDP transports), messages dropped for lack of room, handler errors, commands handled / denied,
+        refused parameter sets, and the signing rejections (None unsigned)."""
+        ep = self.ep
+        return {"received": ep.received, "bad_packets": ep.bad_packets, "drops": dict(ep.drops),
+                "oversized": getattr(ep.transport, "oversized", 0), "dropped_messages": self.dropped_messages,
+                "handler_errors": self.handler_errors, "commands_handled": self.commands_handled,
+                "commands_denied": self.commands_denied, "params_refused": self.param_service.refused,
+                "signing": None if ep.signing is None else ep.signing.counts()}
 
     def _telemetry(self) -> VehicleTelemetry:
         if self._tel is None:
@@ -281,6 +311,7 @@ class GcsServer:
         except Exception as e:  # the vehicle raised: report, keep going
             res = CommandResult(MAV.MAV_RESULT_FAILED, f"command {msg.command} failed: {type(e).__name__}: {e}")
         self.commands_handled += 1
+        self.commands_denied += not res.ok
         ack = self.mav.command_ack_encode(msg.command, res.result, 0, 0, src[0], src[1])
         self.ep.send(ack)
         self._last_cmd = (key, now, ack)
@@ -313,8 +344,12 @@ class GcsServer:
                 return self._start_mission(0, None)
             return v.set_mode(mode)
         if cmd == MAV.MAV_CMD_MISSION_START:
-            first = int(p[0]) if math.isfinite(p[0]) and p[0] >= 0 else 0
-            last = int(p[1]) if math.isfinite(p[1]) and p[1] > 0 else None
+            if not (math.isnan(p[0]) or _index(p[0])):
+                return denied(f"mission start: first item {p[0]} is not an integer >= 0")
+            if not (math.isnan(p[1]) or p[1] in (0.0, -1.0) or _index(p[1])):
+                return denied(f"mission start: last item {p[1]} is not an integer >= 0 (0 or -1: the last)")
+            first = 0 if math.isnan(p[0]) else int(p[0])
+            last = None if math.isnan(p[1]) or p[1] <= 0 else int(p[1])
             return self._start_mission(first, last)
         if cmd == MAV.MAV_CMD_SET_MESSAGE_INTERVAL:
             return self._set_interval(p[0], p[1])
@@ -331,17 +366,19 @@ class GcsServer:
             self._after.append(self._autopilot_version())
             return CommandResult()
         if cmd == MAV_CMD_PHONEPILOT_EXPERIMENT:
-            if not (math.isfinite(p[0]) and p[0] == int(p[0]) and int(p[0]) in set(Experiment)):
+            if not (_index(p[0]) and int(p[0]) in set(Experiment)):
                 return denied(f"experiment index {p[0]} (0 step, 1 figure8, 2 ces)")
-            speed = p[1] if math.isfinite(p[1]) and p[1] != 0.0 else float("nan")
-            if not (math.isnan(speed) or speed > 0.0):
-                return denied(f"experiment speed {p[1]} m/s must be > 0")
+            speed = float("nan") if math.isnan(p[1]) or p[1] == 0.0 else p[1]
+            if not (math.isnan(speed) or 0.0 < speed <= MAX_EXPERIMENT_SPEED):
+                return denied(f"experiment speed {p[1]} m/s must be in (0, {MAX_EXPERIMENT_SPEED:g}] (0 or NaN: "
+                              "the default)")
             return v.run_experiment(int(p[0]), speed)
         return CommandResult(MAV.MAV_RESULT_UNSUPPORTED, "")
 
     def _takeoff_altitude(self, z: float, frame: int | None) -> float:
-        """Altitude above home [m] from NAV_TAKEOFF's param7 / COMMAND_INT z (NaN: the take-off parameter)."""
-        if not math.isfinite(z):
+        """Altitude above home [m] from NAV_TAKEOFF's param7 / COMMAND_INT z (NaN: the take-off parameter; an
+        infinity is no altitude: it stays infinite and is refused)."""
+        if math.isnan(z):
             name = self.options.takeoff_param
             return self.params.get(name) if name in self.params else self.options.takeoff_alt_default_m
         if frame is None or frame in RELATIVE_FRAMES:
@@ -370,8 +407,10 @@ class GcsServer:
         s = self._stream_for(msg_id)
         if s is None:
             return denied(f"message id {msg_id} is not streamed")
-        if not math.isfinite(interval_us) or interval_us < -1:
-            return denied(f"interval {interval_us} us (-1 off, 0 default, > 0 interval)")
+        if not (math.isfinite(interval_us) and -1 <= interval_us <= self.options.max_interval_s * 1e6) \
+                or -1 < interval_us < 0:
+            return denied(f"interval {interval_us} us (-1 off, 0 default, > 0 interval up to "
+                          f"{self.options.max_interval_s:g} s)")
         if interval_us == -1:
             if s.msg_id == MAV.MAVLINK_MSG_ID_HEARTBEAT:
                 return denied("the heartbeat cannot be switched off")

@@ -6,8 +6,8 @@ COMMAND_ACK. Long actions (take-off, landing, missions) then show up in the tele
 
 The phonepilot experiment command (not in MAVLink's common set; MAV_CMD_USER_1 = 31010, in the user range):
   param1 = experiment index (0 step, 1 figure8, 2 ces); param2 = maximum speed [m/s] (figure8's 0.5, 0.9, 1.8,
-  2.3; NaN or 0: the experiment's default); other params unused. The server checks the index and the speed's
-  sign and calls ``Vehicle.run_experiment``; answered like any command.
+  2.3; NaN or 0: the experiment's default; at most MAX_EXPERIMENT_SPEED); other params unused. The server checks
+  the index and the speed and calls ``Vehicle.run_experiment``; answered like any command.
 """
 from __future__ import annotations
 
@@ -23,6 +23,8 @@ from bridge.mission import GeoHome, Waypoint, WaypointCheck
 from bridge.modes import FlightMode
 
 MAV_CMD_PHONEPILOT_EXPERIMENT = MAV.MAV_CMD_USER_1  # 31010
+MAX_EXPERIMENT_SPEED = 5.0
+"""The fastest experiment speed a command may ask [m/s] (the paper flies up to 2.3)."""
 
 
 class Experiment(IntEnum):

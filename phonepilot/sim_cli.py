@@ -79,13 +79,16 @@ def main_sim(a: argparse.Namespace) -> int:
         for s, h in previous.items():
             signal.signal(s, h)
         sim.close()
-    st = result.stats
+    st, ml = result.stats, result.mavlink
     if not a.quiet:
         print(f"phonepilot sim: {result.sim_duration_s:.1f} s sim in {result.wall_s:.1f} s wall, "
               f"{st.overruns} overruns, CPU (loop) {100 * st.busy_s / max(st.wall_s, 1e-9):.0f} %, "
               f"IMU sent {result.sensor['imu_sent']}, frames sent {result.sensor['frames_sent']} dropped "
               f"{result.sensor['frames_dropped']}, MAVLink received {result.mavlink['received']}"
               + ("" if signer is None else f", {signer.rejection_text()}")
+              + f", dropped {ml['bad_packets']} bad and {ml['oversized']} oversized, refused {ml['refused_setpoints']} "
+                f"setpoints and {ml['refused_poses']} poses and {ml['foreign_system']} from other systems, "
+                f"{ml['message_errors']} message errors"
               + (f"; CRASHED: {result.crash_reason}" if result.crashed else ""), flush=True)
     elif result.crashed:
         print(f"phonepilot sim: CRASHED: {result.crash_reason}", file=sys.stderr)

@@ -9,9 +9,20 @@ disarm once landed (sim/failsafe_land.py). ``events`` collects status texts (fai
 telemetry layer to send; ``on_message(msg)``, if set, sees every received message that is not a setpoint or a
 pose (commands, for instance).
 
+Hostile input: a message whose handling raises is dropped and counted (``message_errors``; the loop goes on);
+setpoints that decode() refuses (NaN, a non-unit quaternion, thrust outside [0, 1]) or whose body rates exceed
+``max_body_rate``, and poses that decode() refuses or that lie more than ``max_pose_distance_m`` from the
+origin never reach the controller (``refused_setpoints``, ``refused_poses``). Poses, like setpoints, keep time:
+one stamped at or before the last pose fused is dropped, unless it is ``sender_reset_s`` older (the sender
+restarted: accepted), so a single far-future stamp cannot lock the real poses out.
+
 Signing (``signing``, a bridge.signing.MessageSigner): everything the autopilot sends is signed, and what it
 receives unsigned (but HEARTBEAT and RADIO_STATUS), signed with another key, or replayed is dropped before it
-can act, and counted by the signer (``endpoint.signing.counts()``).
+can act, and counted by the signer (``endpoint.signing.counts()``). Signed, it also acts only on messages from
+its own vehicle's system (the phone, system 1; ``own_system_only_when_signed``): with one key for both links
+(``phonepilot stack --signing-key-file``), a packet captured on the ground link (system 255, a force-disarm
+say) is correctly signed, and its stream is new here, so the signer alone would take it (``foreign_system``
+counts those dropped).
 """
 from __future__ import annotations
 
@@ -63,7 +74,14 @@ class AutopilotOptions:
     """Zero-thrust setpoints received over this long disarm (motors off); a shorter run of them idles the
     motors and stays armed, so one bad packet in flight cannot switch the failsafe off [s]."""
     sender_reset_s: float = 1.0
-    """A setpoint stamped this much older than the newest one means the sender restarted: accept it [s]."""
+    """A setpoint (or pose) stamped this much older than the newest one means the sender restarted: accept it
+    [s]."""
+    max_body_rate: float = 35.0
+    """Body-rate setpoints beyond this (any axis) are refused (2000 deg/s, a gyro's range) [rad/s]."""
+    max_pose_distance_m: float = 1000.0
+    """Poses farther than this from the origin are refused [m]."""
+    own_system_only_when_signed: bool = True
+    """On a signed link, drop (but HEARTBEATs) what comes from another system than ours (see Signing)."""
 
 
 class Autopilot:
@@ -104,6 +122,13 @@ class Autopilot:
         """Status texts (failsafe started, landed and disarmed), oldest first, for telemetry to drain."""
         self.on_message: Callable | None = None
         """Called with each received message that is not a setpoint or pose (None: ignored)."""
+        self.message_errors = 0
+        """Received messages whose handling raised (dropped; ``last_error`` says the latest)."""
+        self.last_error = ""
+        self.refused_setpoints = 0
+        self.refused_poses = 0
+        self.foreign_system = 0
+        self._t_pose_last = -math.inf  # the newest pose stamp fused [s, the sender's clock]
 
     @property
     def R_est(self) -> np.ndarray:
@@ -113,14 +138,45 @@ class Autopilot:
     # --- messages ---------------------------------------------------------------------------------------
     def _receive(self) -> None:
         for msg in self.endpoint.poll():
-            item = decode(msg)
-            if isinstance(item, AttitudeSetpoint):
+            try:
+                self._handle(msg)
+            except Exception as e:  # a hostile message must not stop the attitude loop
+                self.message_errors += 1
+                self.last_error = f"{msg.get_type()}: {type(e).__name__}: {e}"[:200]
+
+    def _handle(self, msg) -> None:
+        kind = msg.get_type()
+        if (self.endpoint.signing is not None and self.options.own_system_only_when_signed
+                and msg.get_srcSystem() != AUTOPILOT_SYSTEM and kind != "HEARTBEAT"):
+            self.foreign_system += 1
+            return
+        item = decode(msg)
+        if isinstance(item, AttitudeSetpoint):
+            if np.max(np.abs(item.omega_c)) <= self.options.max_body_rate:
                 self._accept_setpoint(item)
-            elif isinstance(item, ExternalPose):
-                self.estimator.fuse_external(item.t, so3.quat_to_rot(item.q_wxyz), self.t)
-                self.vertical.fuse_position(self.t, float(item.p_w[2]))
-            elif self.on_message is not None:
-                self.on_message(msg)
+            else:
+                self.refused_setpoints += 1
+        elif isinstance(item, ExternalPose):
+            if np.linalg.norm(item.p_w) <= self.options.max_pose_distance_m:
+                self._accept_pose(item)
+            else:
+                self.refused_poses += 1
+        elif kind == "SET_ATTITUDE_TARGET":
+            self.refused_setpoints += 1
+        elif kind == "ATT_POS_MOCAP":
+            self.refused_poses += 1
+        elif self.on_message is not None:
+            self.on_message(msg)
+
+    def _accept_pose(self, item: ExternalPose) -> None:
+        last = self._t_pose_last
+        if last - self.options.sender_reset_s < item.t <= last:
+            return  # late or repeated
+        if item.t <= last:  # stamped far older: the sender restarted (or the last stamp was garbage)
+            self.estimator._t_meas_last = -math.inf  # its own "older than the last" check starts over too
+        self._t_pose_last = item.t
+        self.estimator.fuse_external(item.t, so3.quat_to_rot(item.q_wxyz), self.t)
+        self.vertical.fuse_position(self.t, float(item.p_w[2]))
 
     def _accept_setpoint(self, item: AttitudeSetpoint) -> None:
         o = self.options

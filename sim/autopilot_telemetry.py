@@ -134,7 +134,7 @@ class AutopilotTelemetry:
             return MAV.MAV_RESULT_ACCEPTED
         if param1 == 0.0:
             zero_thrust = ap.setpoint is not None and ap.setpoint.thrust_norm == 0.0
-            if not ap.armed or zero_thrust or int(round(param2)) == FORCE_DISARM_MAGIC:
+            if not ap.armed or zero_thrust or param2 == FORCE_DISARM_MAGIC:  # (a NaN param2 is no force)
                 if ap.armed:
                     ap.armed = ap.failsafe = False
                     ap.lander.stop()

@@ -401,7 +401,12 @@ class RealtimeSim:
         signing = self.autopilot.endpoint.signing
         return RealtimeResult(self.t, end - wall0, self.crashed, self.crash_reason, st, self.sensors.stats(),
                               {"received": self.autopilot.endpoint.received,
-                               "bad_packets": self.autopilot.endpoint.bad_packets, "sent": self.telemetry.sent,
+                               "bad_packets": self.autopilot.endpoint.bad_packets,
+                               "drops": dict(self.autopilot.endpoint.drops), "oversized": self.udp.oversized,
+                               "refused_setpoints": self.autopilot.refused_setpoints,
+                               "refused_poses": self.autopilot.refused_poses,
+                               "foreign_system": self.autopilot.foreign_system,
+                               "message_errors": self.autopilot.message_errors, "sent": self.telemetry.sent,
                                "clients": [f"{h}:{p}" for h, p in self.udp.clients],
                                "signing": None if signing is None else signing.counts()})
 

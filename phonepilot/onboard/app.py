@@ -531,6 +531,7 @@ class OnboardApp:
                 "frames_dropped": self.backend.frames_dropped if self.backend else 0,
                 "backend": self.backend_stats, "estimator": self.estimator,
                 "gcs_handler_errors": self.gcs.handler_errors, "gcs_bad_packets": self.gcs.ep.bad_packets,
+                "gcs_counters": self.gcs.counters(), "busy_refusals": self.vehicle.busy_refusals,
                 "autopilot_bad_packets": self.phone.endpoint.bad_packets,
                 "gcs_link": _signing_counts(self.gcs.ep), "autopilot_link": _signing_counts(self.phone.endpoint),
                 "failsafe": self.vehicle.failsafe_reason}

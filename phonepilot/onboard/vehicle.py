@@ -11,6 +11,10 @@ sensors, a ready estimator and a live autopilot link (``autopilot_ok``: the app 
 has come from the autopilot for a while: the link is down, or the two ends hold different signing keys).
 
 All methods run on the app's loop thread and return at once. Times are the sim clock of the phone IMU [s].
+
+Floods: a new flight plan (take-off, mission, experiment) is computed on the loop thread (up to ~0.2 s for an
+experiment), so one is made at most every PLAN_INTERVAL_S; a request sooner is denied ("busy", counted in
+``busy_refusals``). Landing is never refused for this, and a LAND while landing keeps the landing under way.
 """
 from __future__ import annotations
 
@@ -39,6 +43,8 @@ PREFLIGHT_DISARM_S = 10.0
 """Armed on the ground without a take-off for this long: disarm (PX4's COM_DISARM_PRFLT) [s]."""
 TAKEOFF_GROUND_S = 0.1
 """Motors off this long after a take-off command: the estimator's static start ends there [s]."""
+PLAN_INTERVAL_S = 1.0
+"""At most one new flight plan (take-off, mission, experiment) this often [s] (see Floods)."""
 
 
 class OnboardVehicle:
@@ -75,6 +81,8 @@ class OnboardVehicle:
         self.estimator_started = False
         self._t_landed: float | None = None
         self._t_armed = 0.0
+        self._t_plan = -math.inf  # when the last flight plan was computed [s]
+        self.busy_refusals = 0
         self.events: list[tuple[float, str]] = []
 
     # ------------------------------------------------------------------ helpers
@@ -109,6 +117,16 @@ class OnboardVehicle:
             return denied("not armed")
         if not self.estimator_ready:
             return denied("estimator not ready (sensors or VIO backend)")
+        return None
+
+    def _plan_slot(self) -> CommandResult | None:
+        """None if a new flight plan may be computed now (and takes the slot), else the denial."""
+        wait = self._t_plan + PLAN_INTERVAL_S - self.t
+        if wait > 0.0:
+            self.busy_refusals += 1
+            return denied(f"busy: a flight plan was made {self.t - self._t_plan:.2f} s ago (one per "
+                          f"{PLAN_INTERVAL_S:g} s)")
+        self._t_plan = self.t
         return None
 
     def _limits(self) -> Limits:
@@ -176,6 +194,9 @@ class OnboardVehicle:
         f = self.fence
         if not f.alt_min <= altitude_m <= f.alt_max:
             return denied(f"take-off altitude {altitude_m:g} m outside [{f.alt_min:g}, {f.alt_max:g}] m")
+        busy = self._plan_slot()
+        if busy is not None:
+            return busy
         if self._airborne():  # in the air: climb or descend to the altitude, then hold
             p, yaw = self._setpoint()
             wp = Waypoint(0, MAV.MAV_CMD_NAV_WAYPOINT, np.array([p[0], p[1], -altitude_m]))
@@ -195,8 +216,8 @@ class OnboardVehicle:
         return ACCEPTED
 
     def land(self) -> CommandResult:
-        if not self._airborne():
-            return ACCEPTED
+        if not self._airborne() or (self.mode == AUTO_LAND and self.landed == MAV.MAV_LANDED_STATE_LANDING):
+            return ACCEPTED  # on the ground, or landing already: the landing under way goes on
         p, yaw = self._setpoint()
         self._set_plan(plans.land(self.t, p, yaw, self._land_speed()), AUTO_LAND, MAV.MAV_LANDED_STATE_LANDING)
         return ACCEPTED
@@ -222,6 +243,9 @@ class OnboardVehicle:
         if bad is not None:
             return bad
         speed = float(self.params.get("PP_EXP_SPEED")) if math.isnan(speed_m_s) else float(speed_m_s)
+        busy = self._plan_slot()
+        if busy is not None:
+            return busy
         on_ground = not self._airborne()
         p, yaw = (self.est.p_w, self._yaw()) if on_ground else self._setpoint()
         t0 = self.t + (TAKEOFF_GROUND_S if on_ground else 0.0)
@@ -237,7 +261,7 @@ class OnboardVehicle:
         return ACCEPTED
 
     def start_mission(self, waypoints: Sequence[Waypoint]) -> CommandResult:
-        bad = self._can_fly()
+        bad = self._can_fly() or self._plan_slot()
         if bad is not None:
             return bad
         on_ground = not self._airborne()
