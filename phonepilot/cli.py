@@ -1,4 +1,4 @@
-"""The ``phonepilot`` command line: fly, estimate, report, design."""
+"""The ``phonepilot`` command line: fly, estimate, compare, campaign, report, design."""
 from __future__ import annotations
 
 import argparse
@@ -34,6 +34,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "simulator's one-time calibration, written to the run folder's imu_calibration.json), "
                         "none, or an imu_calibration.json file")
     f.add_argument("--no-motor-lag", action="store_true", help="ideal motors (no 30 ms lag)")
+    f.add_argument("--faults", metavar="FILE.json|PRESET",
+                   help="fault events: a JSON file holding a list of fault objects (sim/faults.py), or a preset: "
+                        "a fault kind's name (its worst setting at 15 s) or none; replaces the config file's")
     f.add_argument("--config", type=Path, help="take every option from this JSON file (a run's config.json)")
     f.add_argument("--out", type=Path, help="run folder to create (default runs/<experiment>-...)")
     f.add_argument("--rerun", type=Path, metavar="FILE.rrd", help="also write a rerun recording")
@@ -74,6 +77,31 @@ def build_parser() -> argparse.ArgumentParser:
                                             "one is resumed: finished flights are not flown again")
     c.add_argument("--quiet", action="store_true", help="no progress or summary")
 
+    g = sub.add_parser("campaign", help="fly N seeded flights of one experiment, optionally randomised and with "
+                                        "faults, and summarise the failures and accuracy (resumable)")
+    g.add_argument("--flights", type=int, required=True, metavar="N", help="how many flights")
+    g.add_argument("--experiment", choices=EXPERIMENTS, required=True, help="step, figure8 or ces")
+    g.add_argument("--camera", choices=CAMERAS, default="landmarks",
+                   help="landmarks (default: fast) or render (the rendered camera)")
+    g.add_argument("--estimator", choices=ESTIMATORS, default="smoother", help="smoother (default), ekf or truth")
+    g.add_argument("--seed", type=int, default=0, metavar="BASE",
+                   help="flight k has seed BASE + k and draws its random values from (BASE, k) (default 0)")
+    g.add_argument("--randomize", action="store_true",
+                   help="randomise each flight's pad offset, start yaw, speed, textures, sensor noise and wind "
+                        "within the documented ranges (phonepilot/campaign.py, README)")
+    g.add_argument("--faults", default="none", metavar="FILE|PRESET|none",
+                   help="faults drawn into each flight: a JSON file of fault templates, a fault kind's name (its "
+                        "worst setting), worst (one kind per flight at its worst setting), or none (default)")
+    g.add_argument("--workers", type=int,
+                   help="flights at a time (default: the machine's cores, half with --camera render; with --ray "
+                        "the cluster's CPUs)")
+    g.add_argument("--out", type=Path, help="campaign folder (default runs/campaign-<experiment>); an existing one "
+                                            "is resumed: finished flights are not flown again")
+    g.add_argument("--ray", nargs="?", const="auto", metavar="auto|ADDRESS",
+                   help="run the flights as Ray tasks: on the cluster at ADDRESS, or (auto, the default when "
+                        "given bare) the running one or a new local instance")
+    g.add_argument("--quiet", action="store_true", help="no progress or summary")
+
     r = sub.add_parser("report", help="rebuild report.html from a run folder")
     r.add_argument("run_dir", type=Path)
 
@@ -95,6 +123,9 @@ def config_from_args(a: argparse.Namespace) -> FlightConfig:
                               ("camera", a.camera), ("seed", a.seed)) if v is not None}
     if a.no_motor_lag:
         over["motor_lag"] = False
+    if getattr(a, "faults", None) is not None:
+        from phonepilot.config import faults_from_arg
+        over["faults"] = faults_from_arg(a.faults)
     if a.imu_calibration is not None:  # a file's path is recorded absolute, so config.json flies it again
         c = a.imu_calibration
         over["imu_calibration"] = c if c in IMU_CALIBRATIONS or not c else str(Path(c).absolute())
@@ -135,6 +166,9 @@ def main(argv: list[str] | None = None) -> int:
             run_compare(args.suite, parse_seeds(args.seeds), out, pipelines, args.camera, args.workers,
                         args.batch, args.quiet)
             return 0
+        if args.command == "campaign":
+            from phonepilot.campaign import main_campaign
+            return main_campaign(args, sys.argv[1:] if argv is None else argv)
         if args.command == "report":
             from evaluation.report import write_report
             print(write_report(args.run_dir))

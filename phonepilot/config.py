@@ -12,6 +12,9 @@ CAMERAS = ("render", "landmarks")
 IMU_CALIBRATIONS = ("sim", "none")  # or a file's path
 ROOM_OF = {"step": "grasp_lab", "figure8": "grasp_lab", "ces": "ces_stage"}
 MAX_SPEED = 3.0
+MAX_PAD_OFFSET = 1.0  # m, per axis
+MAX_NOISE_SCALE = 10.0
+MAX_WIND = 10.0  # m/s
 AUTOPILOT_HZ = 500  # the simulated autopilot's loop rate; physics_hz must be a multiple of it
 # Keys a run's config.json records beside the options; they are not options and are ignored when the file is
 # read back (editing "vehicle" there changes nothing: the vehicle follows from the options).
@@ -49,6 +52,24 @@ class FlightConfig:
     """The phone IMU's scale/misalignment calibration the smoother applies: sim (the simulator's one-time
     calibration of this IMU, 0.1 % residual per entry, written to the run folder's imu_calibration.json),
     none (readings used as they are), or the path of an imu_calibration.json file."""
+    faults: tuple[dict, ...] = ()
+    """Fault events, one dict each (``{"kind": "camera_blackout", "t_start": 12.0, "duration": 1.0}``): kinds,
+    parameters, units, ranges and worst settings in sim/faults.py. Default: none."""
+    pad_offset: tuple[float, float] = (0.0, 0.0)
+    """The pad's xy displacement from the experiment's own pad [m], each within +-MAX_PAD_OFFSET: the vehicle
+    starts there (and the estimator is told so); it climbs above the pad, then moves to the mission's hover
+    point, and flies the mission in the room as before."""
+    yaw0_deg: float = 0.0
+    """The pad's yaw, the start heading [deg] in [-180, 180]: the vehicle turns to the mission's yaw after the
+    take-off (in the move to the hover point)."""
+    texture_seed: int | None = None
+    """Seed of the room's textures and landmark map (None: the flight's seed, as before)."""
+    noise_scale: float = 1.0
+    """Multiplies every sensor noise sigma [-] in [0, MAX_NOISE_SCALE]: both IMUs' white noise and bias walks,
+    the camera's pixel noise (landmark pixels, rendered grey levels). The estimators keep their tuning."""
+    wind_mps: float = 0.0
+    """Steady horizontal wind [m/s] in [0, MAX_WIND], its direction drawn from the seed (generator "wind");
+    wind_gust faults add to it. Force model: sim/vehicle.py Vehicle.set_wind."""
 
     @property
     def room(self) -> str:
@@ -91,14 +112,48 @@ class FlightConfig:
                 ImuCalibration.load(c)
             except ImuCalibrationError as e:
                 raise ConfigError(f"imu_calibration (sim, none or a file's path): {e}") from None
+        self._validate_issue6()
         if self.physics_hz % AUTOPILOT_HZ or self.physics_hz % self.control_hz:
             raise ConfigError(f"physics_hz ({self.physics_hz}) must be a multiple of the autopilot's "
                               f"{AUTOPILOT_HZ} Hz and of control_hz ({self.control_hz})")
         return self
 
+    def _validate_issue6(self) -> None:
+        """faults, pad_offset, yaw0_deg, texture_seed, noise_scale, wind_mps."""
+        from sim.faults import FaultError, parse_faults
+        if not isinstance(self.faults, tuple):
+            raise ConfigError(f"faults must be a list of fault objects, got {type(self.faults).__name__}")
+        try:
+            parse_faults(self.faults)
+        except FaultError as e:
+            raise ConfigError(str(e)) from None
+
+        def number(v) -> bool:
+            return not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
+
+        o = self.pad_offset
+        if (not isinstance(o, tuple) or len(o) != 2 or not all(number(c) and abs(c) <= MAX_PAD_OFFSET for c in o)):
+            raise ConfigError(f"pad_offset must be two numbers [m] within +-{MAX_PAD_OFFSET:g}, got {o!r}")
+        if not number(self.yaw0_deg) or not -180.0 <= self.yaw0_deg <= 180.0:
+            raise ConfigError(f"yaw0_deg must be a number in [-180, 180] deg, got {self.yaw0_deg!r}")
+        ts = self.texture_seed
+        if ts is not None and (isinstance(ts, bool) or not isinstance(ts, int) or ts < 0):
+            raise ConfigError(f"texture_seed must be null or a non-negative integer, got {ts!r}")
+        if not number(self.noise_scale) or not 0.0 <= self.noise_scale <= MAX_NOISE_SCALE:
+            raise ConfigError(f"noise_scale must be in [0, {MAX_NOISE_SCALE:g}], got {self.noise_scale!r}")
+        if not number(self.wind_mps) or not 0.0 <= self.wind_mps <= MAX_WIND:
+            raise ConfigError(f"wind_mps must be in [0, {MAX_WIND:g}] m/s, got {self.wind_mps!r}")
+
+    @property
+    def room_seed(self) -> int:
+        """The seed of the room's textures and landmark map: texture_seed, else the flight's seed."""
+        return self.seed if self.texture_seed is None else self.texture_seed
+
     def to_dict(self) -> dict:
         d = asdict(self)
         d["linear_drag"] = list(self.linear_drag)
+        d["faults"] = [dict(f) for f in self.faults]
+        d["pad_offset"] = list(self.pad_offset)
         return d
 
     @classmethod
@@ -112,9 +167,12 @@ class FlightConfig:
             v = kw.get(name)
             if isinstance(v, float) and v.is_integer():
                 kw[name] = int(v)
-        if "linear_drag" in kw:
-            drag = kw["linear_drag"]
-            kw["linear_drag"] = tuple(drag) if isinstance(drag, (list, tuple)) else drag
+        for name in ("linear_drag", "pad_offset", "faults"):  # JSON lists -> tuples
+            v = kw.get(name)
+            if isinstance(v, list):
+                kw[name] = tuple(v)
+        if isinstance(kw.get("texture_seed"), float) and kw["texture_seed"].is_integer():
+            kw["texture_seed"] = int(kw["texture_seed"])
         return cls(**kw).validate()
 
     @classmethod
@@ -129,3 +187,27 @@ class FlightConfig:
         if not isinstance(d, dict):
             raise ConfigError(f"config file {p} must hold a JSON object")
         return cls.from_dict(d)
+
+
+def faults_from_arg(arg: str) -> tuple[dict, ...]:
+    """``--faults``: a preset name (sim.faults.PRESETS: none, or a fault kind for its worst setting at 15 s) or
+    the path of a JSON file holding a list of fault objects. Returns the fault dicts (validated)."""
+    from sim.faults import PRESETS, FaultError, parse_faults
+    if arg in PRESETS:
+        return tuple(dict(d) for d in PRESETS[arg])
+    p = Path(arg)
+    if not p.suffix == ".json" and not p.exists():
+        raise ConfigError(f"--faults {arg!r} is neither a preset ({', '.join(PRESETS)}) nor a JSON file")
+    try:
+        d = json.loads(p.read_text())
+    except OSError as e:
+        raise ConfigError(f"cannot read faults file {p}: {e.strerror}") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ConfigError(f"faults file {p} is not valid JSON: {e}") from None
+    if not isinstance(d, list):
+        raise ConfigError(f"faults file {p} must hold a JSON list of fault objects")
+    try:
+        parse_faults(d)
+    except FaultError as e:
+        raise ConfigError(f"faults file {p}: {e}") from None
+    return tuple(d)

@@ -19,7 +19,7 @@ from estimator.imu_calibration import ImuCalibration
 from estimator.rest import gravity_attitude
 from estimator.smoother import Smoother, SmootherOptions
 from estimator.types import FeatureFrame, ImuSample, NavEstimate
-from phonepilot.failsafe import DivergenceMonitor, FailsafeOptions
+from phonepilot.failsafe import DivergenceMonitor, FailsafeOptions, ImuGate
 from phonepilot.phone import StateEstimate
 from phonepilot.vio_data import intrinsics_of
 
@@ -82,9 +82,16 @@ class VioStateSource:
         self.latest: NavEstimate | None = None
         self.failsafe_options = failsafe
         self.monitor: DivergenceMonitor | None = None  # from the backend's start
+        self.imu_gate = ImuGate(failsafe)
         self.vio_estimates: list[NavEstimate] = []  # the backend's estimates (with covariance)
         self.timing: dict[str, list[float]] = {"frontend_ms": [], "backend_keyframe_ms": [],
                                                "backend_frame_ms": [], "front_us": []}
+        self._t_imu = -np.inf  # the newest IMU sample's time [s]
+        self._waiting: deque = deque()  # frames stamped ahead of the IMU, waiting for it (frame_wait_s)
+
+    frame_wait_s = 0.0
+    """A frame stamped more than this after the newest IMU sample [s] waits until the IMU reaches within this
+    of its stamp (a wrong stamp or a camera-IMU time offset: the 200 Hz front takes no anchor ahead of it)."""
 
     @property
     def initial_estimate(self) -> NavEstimate:
@@ -128,6 +135,14 @@ class VioStateSource:
     def on_imu(self, s: ImuSample) -> StateEstimate:
         if self.imu_calibration is not None:  # the one place the calibration is applied
             s = ImuSample(s.t, *self.imu_calibration.apply(s.accel_b, s.gyro_b))
+        e, floor_z = self.latest, self._initial.p_w[2]  # NED: the pad's height, z down
+        airborne = e is None or e.p_w[2] < floor_z - self.failsafe_options.imu_gate_above_m
+        a, g = self.imu_gate(s.t, s.accel_b, s.gyro_b, active=airborne)  # a spike: the last good sample instead
+        if a is not s.accel_b:
+            s = ImuSample(s.t, a, g)
+        gap, self._t_imu = s.t - self._t_imu, s.t
+        if self.started and self.latest is not None and gap > self.failsafe_options.restart_gap_s:
+            return self._restart_after_gap(s, gap)
         if not self.started:
             i = self._initial
             if s.t < self.start_time:  # on the pad, motors off: static, the IMU reads its biases
@@ -155,7 +170,33 @@ class VioStateSource:
         est = self._propagate(s)
         self.latest = est
         self.monitor.check(s.t, est.p_w, est.v_w)
+        while self._waiting and self._waiting[0].t_capture <= s.t + self.frame_wait_s:
+            self._use(self._waiting.popleft())
         return StateEstimate(est.t, est.p_w, est.v_w, est.R_wb, None)
+
+    def _restart_after_gap(self, s: ImuSample, gap: float) -> StateEstimate:
+        """The IMU was lost for gap [s]: re-initialise the 200 Hz filter at s.t from its last estimate carried at
+        constant velocity (the failsafe policy's re-initialise; the backend keeps its state and landmarks)."""
+        e = self.latest
+        start = NavEstimate(s.t, e.R_wb, e.p_w + e.v_w * gap, e.v_w, e.b_a, e.b_g)
+        why = (f"no IMU sample for {gap:.2f} s: the 200 Hz filter restarted from the last estimate carried at "
+               "constant velocity")
+        est = self._restart(start, s)
+        self.monitor.reinitialised(s.t, why)
+        self.latest = est
+        self.monitor.check(s.t, est.p_w, est.v_w)
+        return StateEstimate(est.t, est.p_w, est.v_w, est.R_wb, None)
+
+    def _restart(self, start: NavEstimate, s: ImuSample) -> NavEstimate:
+        """After an IMU gap: the 200 Hz filter restarts at ``start`` (stamped s.t, s the first sample after
+        the gap); the backend takes s and bridges the gap. Returns the state now."""
+        raise NotImplementedError
+
+    @property
+    def failsafe_actions(self) -> list[dict]:
+        """Every failsafe action of the health checks (IMU test, divergence monitor), oldest first."""
+        acts = self.imu_gate.actions + (self.monitor.actions if self.monitor is not None else [])
+        return sorted(acts, key=lambda a: a["t_s"])
 
     @property
     def diverged(self) -> str | None:
@@ -170,8 +211,19 @@ class VioStateSource:
         return best
 
     def on_frame(self, frame) -> None:
-        if not self.started or frame.t_capture <= self._last_frame_t():
-            return  # the frame of the initial state itself
+        if not self.started or not np.isfinite(frame.t_capture) or frame.t_capture <= self._last_frame_t():
+            return  # the frame of the initial state itself; or a repeated, late or wrongly stamped one
+        if frame.t_capture > self._t_imu + self.frame_wait_s or self._waiting:  # wait, in stamp order
+            if not self._waiting or frame.t_capture > self._waiting[-1].t_capture:
+                self._waiting.append(frame)
+            return
+        self._use(frame)
+
+    def _use(self, frame) -> None:
+        """One frame (stamped after the last one used, the IMU near its stamp) through the front end (an
+        image) and into the backend."""
+        if frame.t_capture <= self._last_frame_t():
+            return
         gray = getattr(frame, "gray", None)
         if gray is not None:  # a rendered image: the front end tracks it
             if self.frontend is None:
@@ -185,8 +237,9 @@ class VioStateSource:
             ff = self.frontend.process(frame.t_capture, gray, prior)
             self.timing["frontend_ms"].append(float(ff.stats.get("ms", float("nan"))))
         else:  # the landmark camera's tracks
-            uv = np.asarray(frame.uv, float)
-            ff = FeatureFrame(frame.t_capture, np.asarray(frame.track_ids), uv, self._to_normalised(uv),
+            uv = np.asarray(frame.uv, float).reshape(-1, 2)
+            xy = self._to_normalised(uv) if len(uv) else np.zeros((0, 2))  # a frame without tracks
+            ff = FeatureFrame(frame.t_capture, np.asarray(frame.track_ids), uv, xy,
                               descriptors=getattr(frame, "descriptors", None))
         self._update(ff, gray)
 
@@ -255,6 +308,14 @@ class SmootherStateSource(VioStateSource):
         self.front.add_imu(s)
         return self.front.set_anchor(initial)
 
+    def _restart(self, start: NavEstimate, s: ImuSample) -> NavEstimate:
+        """The smoother bridges the gap (its next IMU factor holds this sample over it) and keeps its landmarks;
+        the 200 Hz front, which cannot integrate a gap, restarts at ``start`` until the next keyframe."""
+        self.smoother.add_imu(s)
+        self.front = PreintegrationFront(self.front.options)
+        self.front.add_imu(s)
+        return self.front.set_anchor(start)
+
     def _propagate(self, s: ImuSample) -> NavEstimate:
         self.smoother.add_imu(s)
         if not self.front.anchored:
@@ -275,9 +336,10 @@ class SmootherStateSource(VioStateSource):
             self.timing["backend_keyframe_ms"].append(float(self.smoother.health["last_update_ms"]))
             self.vio_estimates.append(est)
             h = self.smoother.health
-            # "seeing" counts the frame's tracks: on the pad and in the vertical take-off nothing has the
-            # parallax to become a landmark yet, and the vehicle is not blind for that
-            self.monitor.on_keyframe(est.t, len(ff), h["resets"], est.cov)
+            # "seeing" counts the frame's tracks until the smoother first uses landmarks (on the pad and in the
+            # vertical take-off nothing has the parallax to become one), then the landmarks it used
+            self.monitor.on_keyframe(est.t, len(ff), h["resets"], est.cov, h.get("last_error", ""),
+                                     landmarks_used=h["tracks_used"])
             self.front.set_anchor(est)
 
 
@@ -357,6 +419,14 @@ class EkfStateSource(VioStateSource):
         self.ukf.initialize(initial, ukf_sigmas)
         return initial
 
+    def _restart(self, start: NavEstimate, s: ImuSample) -> NavEstimate:
+        """The EKF propagates over the gap; the UKF restarts at ``start`` until the next pose (frames captured
+        in the gap are dropped: the UKF takes no pose from before its restart)."""
+        self.ekf.add_imu(s)
+        self.ukf.initialize(start)
+        self._waiting = deque(f for f in self._waiting if f.t_capture > start.t)
+        return start
+
     def _propagate(self, s: ImuSample) -> NavEstimate:
         self.ekf.add_imu(s)
         t0 = time.perf_counter()
@@ -374,7 +444,7 @@ class EkfStateSource(VioStateSource):
         self.timing["backend_keyframe_ms"].append(ms)
         self.vio_estimates.append(est)
         h = self.ekf.health
-        self.monitor.on_keyframe(est.t, len(ff), h.get("resets", 0), est.cov)
+        self.monitor.on_keyframe(est.t, len(ff), h.get("resets", 0), est.cov, h.get("last_error", ""))
         t0 = time.perf_counter()
         self.ukf.add_pose(est)  # stamped at the frame's capture: the UKF replays the samples since
         self.timing["front_update_us"].append(1e6 * (time.perf_counter() - t0))

@@ -1,14 +1,29 @@
 """From a FlightConfig to the mission the phone flies (control/trajectories.py), with the metadata the
-metrics need (absolute step times, the tracking window)."""
+metrics need (absolute step times, the tracking window).
+
+A displaced or turned pad (``pad_offset``, ``yaw0_deg``) keeps the experiment's path in the room: the vehicle
+waits on its pad for the usual time, climbs straight up to the usual altitude over the usual time, then moves
+(min-snap, within the take-off limits, turning to the mission's yaw at most 1 rad/s) to the experiment's hover
+point, a "hover" phase; everything after is the experiment as before, later by that move's duration.
+"""
 from __future__ import annotations
 
+import math
+
+import numpy as np
+
 from control import trajectories
-from control.minsnap import TrajectoryError
-from control.planner import MissionOptions
+from control.flat import FlatOutput
+from control.minsnap import FlatSamples, TrajectoryError, allocate_times, check_limits, minimum_snap
+from control.planner import Mission, MissionBuilder, MissionOptions
 from phonepilot.config import ConfigError, FlightConfig
 from sim.vehicle import FRAME_HALF_HEIGHT
+from sim.world import flight_box
 
 GROUND_Z = -FRAME_HALF_HEIGHT  # NED z of the body's centre resting on the floor
+PAD_MARGIN = 0.3  # m: a pad keeps this far inside the room's flight box
+MAX_YAW_RATE = 1.0  # rad/s: the peak yaw rate of the move from a turned pad
+_PEAK_OVER_MEAN = 2.2  # a rest-to-rest min-snap piece's peak rate over its mean rate (35/16 = 2.19)
 
 
 def build_mission(config: FlightConfig):
@@ -22,6 +37,8 @@ def build_mission(config: FlightConfig):
             mission = trajectories.ces(options=options, max_speed=config.speed)
     except TrajectoryError as e:
         raise ConfigError(f"cannot plan the {config.experiment} mission at {config.speed} m/s: {e}") from None
+    if tuple(config.pad_offset) != (0.0, 0.0) or config.yaw0_deg != 0.0:
+        mission = from_pad(mission, config, options)
     t0, t1 = mission.phase_window("track")
     mission.metadata["track_start_s"] = t0
     mission.metadata["track_end_s"] = t1
@@ -31,3 +48,83 @@ def build_mission(config: FlightConfig):
         md["step_axes"] = list(md["axes"])
         md["step_sizes_m"] = [-md["step_m"] if a == "z" else md["step_m"] for a in md["axes"]]
     return mission
+
+
+class YawTurn:
+    """A turn on the spot at p_w (3,) [m] from yaw0 to yaw1 [rad] over ``duration`` [s], rest to rest with the
+    septic smoothstep s = 35 u^4 - 84 u^5 + 70 u^6 - 20 u^7, u = t / duration (zero rate, acceleration and
+    jerk at both ends; peak rate 35/16 of the mean)."""
+
+    _C = np.array([0, 0, 0, 0, 35, -84, 70, -20], float)  # s(u), coefficients of u^0 .. u^7
+
+    def __init__(self, p_w, yaw0: float, yaw1: float, duration: float):
+        self.p_w, self.yaw0, self.yaw1 = np.array(p_w, float), float(yaw0), float(yaw1)
+        self.duration = float(duration)
+
+    def _yaw(self, ts: np.ndarray) -> np.ndarray:
+        """(3, n): yaw, yaw rate, yaw acceleration at times ts (n,) [s]."""
+        T, dy = self.duration, self.yaw1 - self.yaw0
+        u = np.clip(np.asarray(ts, float) / T, 0.0, 1.0)
+        c = self._C
+        d1 = np.polyder(c[::-1])
+        d2 = np.polyder(d1)
+        return np.vstack((self.yaw0 + dy * np.polyval(c[::-1], u), dy * np.polyval(d1, u) / T,
+                          dy * np.polyval(d2, u) / T ** 2))
+
+    def sample(self, t: float) -> FlatOutput:
+        y, r, a = self._yaw(np.array([t]))[:, 0]
+        return FlatOutput(p_w=self.p_w.copy(), yaw=float(y), yaw_rate=float(r), yaw_acc=float(a))
+
+    def sample_many(self, ts) -> FlatSamples:
+        ts = np.asarray(ts, dtype=float).reshape(-1)
+        V = np.zeros((ts.size, 5, 4))
+        V[:, 0, :3] = self.p_w
+        V[:, :3, 3] = self._yaw(ts).T
+        return FlatSamples.from_table(ts, V)
+
+    def end(self) -> tuple[np.ndarray, float]:
+        return self.p_w.copy(), self.yaw1
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def from_pad(mission: Mission, config: FlightConfig, options: MissionOptions) -> Mission:
+    """The mission flown from the displaced / turned pad (see the module's docstring)."""
+    pieces = mission.pieces
+    names = [p[0] for p in pieces]
+    if names[:2] != ["ground", "takeoff"] or names[2] == "takeoff":
+        raise ConfigError(f"the {config.experiment} mission does not start with one ground and one take-off piece")
+    (_, _, ground), (_, t_to, takeoff) = pieces[0], pieces[1]
+    home = ground.p_w
+    top = takeoff.sample(takeoff.duration)
+    pad = np.array([home[0] + config.pad_offset[0], home[1] + config.pad_offset[1], home[2]])
+    lo, hi = flight_box(config.room)
+    if np.any(pad[:2] < lo[:2] + PAD_MARGIN) or np.any(pad[:2] > hi[:2] - PAD_MARGIN):
+        raise ConfigError(f"pad_offset {list(config.pad_offset)} puts the pad at ({pad[0]:.2f}, {pad[1]:.2f}) m, "
+                          f"closer than {PAD_MARGIN} m to the edge of the {config.room} flight box "
+                          f"x [{lo[0]:g}, {hi[0]:g}], y [{lo[1]:g}, {hi[1]:g}]")
+    yaw_m = float(top.yaw)
+    yaw0 = yaw_m - _wrap(yaw_m - math.radians(config.yaw0_deg))  # the pad's heading, within pi of the mission's
+    b = MissionBuilder(pad, yaw0, options).ground(ground.duration).takeoff(-top.p_w[2], takeoff.duration)
+    start = b.build().pieces
+    above = b.position
+    W = np.vstack((above, top.p_w))
+    T = max(1.0, _PEAK_OVER_MEAN * abs(yaw_m - yaw0) / MAX_YAW_RATE)
+    if np.linalg.norm(W[1] - W[0]) > 1e-3:
+        T = max(T, float(np.sum(allocate_times(W, options.takeoff_limits))))
+        move = minimum_snap(W, [T], yaw=[yaw0, yaw_m])
+        check_limits(move, options.takeoff_limits)
+    else:  # the pad is turned, not moved: turn on the spot
+        move = YawTurn(top.p_w, yaw0, yaw_m, T)
+    end = move.sample(move.duration)
+    if np.linalg.norm(end.p_w - top.p_w) > 1e-6:
+        raise ConfigError(f"the move from the pad ends at {end.p_w}, not at the hover point {top.p_w}")
+    shift = t_to + takeoff.duration  # where the original hover begins, and the move does now
+    out = start + [("hover", shift, move)]
+    out += [(n, t0 + move.duration, p) for n, t0, p in pieces[2:]]
+    md = dict(mission.metadata)
+    md.update({"pad_w": pad.tolist(), "pad_yaw_deg": math.degrees(yaw0), "pad_move_s": move.duration})
+    return Mission(out, mission.name, md)
+

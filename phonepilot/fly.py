@@ -22,13 +22,16 @@ from evaluation.trajectory import PoseTrajectory, rots_to_quats, write_tum
 from estimator.imu_calibration import FILE_NAME as IMU_CALIBRATION_FILE
 from estimator.imu_calibration import ImuCalibration
 from phonepilot.config import FlightConfig
-from phonepilot.experiments import build_mission
+from phonepilot.experiments import GROUND_Z, build_mission
 from phonepilot.run_folder import OutputError, check_can_create, staged_folder
 from phonepilot.runner import PHASES, LockstepFlight
 from phonepilot.seeds import sensor_rng
-from sim.camera import CameraModel
+from sim.autopilot import AutopilotOptions
+from sim.camera import CameraModel, RenderOptions
 from sim.camera_sources import LandmarkSource, RenderedSource
+from sim.faults import FaultSchedule, parse_faults
 from sim.imu import ImuModel, ImuOptions
+from sim.landmarks import LandmarkCameraOptions
 from sim.world import build_room
 
 SCHEMA_VERSION = 1
@@ -36,13 +39,34 @@ RERUN_IMAGE_EVERY = 6  # keep every 6th camera frame (5 Hz) for the recording
 
 
 def _camera_factory(config: FlightConfig, model: CameraModel):
-    room_name = config.room
+    room_name, k = config.room, config.noise_scale
 
     def make(client, room, seed):
         if config.camera == "landmarks":
-            return LandmarkSource(room, model, int(sensor_rng(seed, "camera").integers(2**31)))
-        return RenderedSource(room_name, seed, model, int(sensor_rng(seed, "camera").integers(2**31)))
+            options = LandmarkCameraOptions()
+            options = replace(options, noise_sigma_px=k * options.noise_sigma_px)
+            return LandmarkSource(room, model, int(sensor_rng(seed, "camera").integers(2**31)), options)
+        options = RenderOptions()
+        return RenderedSource(room_name, config.room_seed, model, int(sensor_rng(seed, "camera").integers(2**31)),
+                              replace(options, noise_sigma=k * options.noise_sigma))
     return make
+
+
+def steady_wind_w(config: FlightConfig) -> np.ndarray | None:
+    """The steady wind (3,) [m/s] NED: config.wind_mps toward a horizontal direction drawn from the seed
+    (generator "wind"); None without wind."""
+    if config.wind_mps <= 0.0:
+        return None
+    az = float(sensor_rng(config.seed, "wind").uniform(-math.pi, math.pi))
+    return config.wind_mps * np.array([math.cos(az), math.sin(az), 0.0])
+
+
+def fault_schedule(config: FlightConfig) -> FaultSchedule | None:
+    """The flight's faults and wind (sim/faults.py), drawing from the generator "faults"; None without any."""
+    wind = steady_wind_w(config)
+    if not config.faults and wind is None:
+        return None
+    return FaultSchedule(parse_faults(config.faults), sensor_rng(config.seed, "faults"), wind)
 
 
 def sim_imu_calibration(seed: int, control_hz: int = 200) -> ImuCalibration:
@@ -96,12 +120,14 @@ def run_flight(config: FlightConfig, progress: Callable[[float, float], None] | 
         from phonepilot.estimators import EkfStateSource
         state_source = partial(EkfStateSource, camera_model=model, start_time=mission.phase_window("takeoff")[0],
                                images=config.camera == "render", imu_calibration=imu_calibration_of(config))
+    k = config.noise_scale  # both IMUs' white noise and bias walks
     flight = LockstepFlight(
         mission, config.seed, params=params,
-        room_builder=lambda c, seed: build_room(c, config.room, seed),
+        autopilot_options=AutopilotOptions(imu=ImuOptions.autopilot().noise_scaled(k)),
+        room_builder=lambda c, seed: build_room(c, config.room, config.room_seed),
         camera_factory=_camera_factory(config, model), physics_hz=config.physics_hz,
-        control_hz=config.control_hz, motor_lag=config.motor_lag, on_frame=on_frame,
-        state_source_factory=state_source)
+        control_hz=config.control_hz, motor_lag=config.motor_lag, phone_imu=ImuOptions().noise_scaled(k),
+        on_frame=on_frame, state_source_factory=state_source, faults=fault_schedule(config))
     try:
         result = flight.run(progress)
         room = flight.room
@@ -172,6 +198,27 @@ def _batch_metrics(result, t_lo: float, t_hi: float, gt: PoseTrajectory, truth: 
         "wall_s": wall}
 
 
+LANDED_HEIGHT_M = 0.05
+"""The vehicle ends "landed" when its centre is within this of its resting height and slower than 0.5 m/s (a
+complete flight ends at touchdown, at 0.25 m/s)."""
+
+
+def failsafe_metrics(result) -> dict:
+    """metrics.json's "failsafe" block: every action with its cause, whether (and why, when) a failsafe landed
+    the vehicle, and where the vehicle ended."""
+    actions = list(getattr(result, "failsafe_actions", []) or [])
+    landing = [a for a in actions if a["action"] == "land"
+               or (a["action"] == "autopilot" and a["cause"].startswith("failsafe: no setpoint"))]
+    reason = getattr(result, "failsafe", "") or (landing[0]["cause"] if landing else None)
+    L = result.log
+    p_end = L["p_w"][-1] if len(L["t"]) else np.full(3, np.nan)
+    v_end = L["v_w"][-1] if len(L["t"]) else np.full(3, np.nan)
+    landed = bool(GROUND_Z - p_end[2] < LANDED_HEIGHT_M and np.linalg.norm(v_end) < 0.5)
+    return {"fired": bool(actions),
+            "landing": bool(landing), "reason": reason, "t_s": landing[0]["t_s"] if landing else None,
+            "actions": actions, "landed": landed, "end_p_w": [float(x) for x in p_end]}
+
+
 def _status(result) -> str:
     """complete, crashed: why, failsafe: why (the divergence failsafe held, then landed), or incomplete."""
     if result.completed:
@@ -193,7 +240,9 @@ def compute_metrics(config: FlightConfig, mission, result) -> dict:
          "estimator": config.estimator, "camera": config.camera, "seed": config.seed,
          "imu_calibration": config.imu_calibration,
          "completed": bool(result.completed), "crashed": bool(result.crashed),
-         "status": _status(result), "failsafe": getattr(result, "failsafe", "") or None,
+         "status": _status(result), "failsafe": failsafe_metrics(result),
+         "faults": {"count": len(getattr(result, "faults", []) or []), "applied": getattr(result, "faults", []) or [],
+                    "steady_wind_w": None if steady_wind_w(config) is None else steady_wind_w(config).tolist()},
          "sim_duration_s": float(result.sim_duration_s), "wall_s": float(result.wall_s),
          "realtime_factor": float(result.sim_duration_s / result.wall_s) if result.wall_s > 0 else None,
          "link": result.stats}
@@ -258,6 +307,11 @@ def write_run_folder(out: Path, config: FlightConfig, mission, result, images, r
         arrays.update(vio or {})  # keyframe rows: their own length, vio_t
         np.savez_compressed(tmp / "flight.npz", phase_names=np.array(PHASES), **arrays)
         atomic_write_text(tmp / "metrics.json", json.dumps(metrics, indent=2, default=_json_default) + "\n")
+        if config.faults or config.wind_mps > 0:
+            faults = {"faults": metrics["faults"]["applied"], "steady_wind_w": metrics["faults"]["steady_wind_w"],
+                      "failsafe_actions": metrics["failsafe"]["actions"],
+                      "events": getattr(result, "fault_events", [])}
+            atomic_write_text(tmp / FAULTS_FILE, json.dumps(faults, indent=1, default=_json_default) + "\n")
         write_report(tmp)
         inside = _inside(rerun_path, out) if rerun_path is not None else None
         if inside is not None:  # e.g. --rerun RUN/flight.rrd: part of the run folder
@@ -273,7 +327,8 @@ def write_run_folder(out: Path, config: FlightConfig, mission, result, images, r
     return metrics
 
 
-RUN_FOLDER_FILES = ("config.json", "metrics.json", IMU_CALIBRATION_FILE, "groundtruth.tum", "truth.tum",
+FAULTS_FILE = "faults.json"
+RUN_FOLDER_FILES = ("config.json", "metrics.json", FAULTS_FILE, IMU_CALIBRATION_FILE, "groundtruth.tum", "truth.tum",
                     "setpoint.tum", "estimate_control.tum", "estimate_vio.tum", "flight.npz", "report.html")
 
 

@@ -9,7 +9,7 @@ from collections import deque
 
 import numpy as np
 
-from sim.camera import CameraModel
+from sim.camera import CameraModel, RenderOptions
 from sim.landmarks import LandmarkCamera, LandmarkCameraOptions
 from sim.render_process import RenderWorker
 
@@ -45,11 +45,14 @@ class RenderedSource:
 
     kind = "render"
 
-    def __init__(self, room_name: str, room_seed: int, model: CameraModel, noise_seed: int):
+    def __init__(self, room_name: str, room_seed: int, model: CameraModel, noise_seed: int,
+                 options: RenderOptions | None = None):
+        """options: the renderer's (default RenderOptions(): 2 grey levels of pixel noise)."""
         self.model = model
         self.rate_hz = model.rate_hz
         self.latency_s = model.latency_s
-        self.worker = RenderWorker(room_name, room_seed, model, noise_seed)
+        self.worker = RenderWorker(room_name, room_seed, model, noise_seed,
+                                   **({} if options is None else {"options": options}))
         self._pending: deque = deque()
 
     def capture(self, frame_index: int, t: float, R_wb: np.ndarray, p_wb: np.ndarray) -> None:

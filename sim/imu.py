@@ -12,7 +12,7 @@ it as ``estimator.imu_calibration.ImuCalibration``; sim/ does not import estimat
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -44,6 +44,13 @@ class ImuOptions:
         return ImuOptions(rate_hz=500.0, gyro_noise_density=3e-4, accel_noise_density=4e-3,
                           gyro_bias_walk=3e-5, accel_bias_walk=4e-3, gyro_turn_on_bias=1e-2,
                           accel_turn_on_bias=0.08, scale_misalignment=5e-3)
+
+    def noise_scaled(self, k: float) -> "ImuOptions":
+        """These options with the white noise densities and the bias random walks times k [-] (turn-on biases
+        and scale/misalignment unchanged: the one-time calibration sees the same IMU)."""
+        return replace(self, gyro_noise_density=k * self.gyro_noise_density,
+                       accel_noise_density=k * self.accel_noise_density,
+                       gyro_bias_walk=k * self.gyro_bias_walk, accel_bias_walk=k * self.accel_bias_walk)
 
     @staticmethod
     def ideal(rate_hz: float = 200.0) -> "ImuOptions":

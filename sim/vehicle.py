@@ -16,6 +16,9 @@ from sim import frames
 from sim.motors import Motors
 
 FRAME_HALF_HEIGHT = 0.04  # m: the body's centre sits this high above the floor when landed
+WIND_DRAG_KG_PER_M = 0.03
+"""Quadratic air drag of the vehicle, 0.5 rho C_d A [kg/m]: air 1.2 kg/m^3, C_d A = 0.05 m^2 (a 40 cm frame
+with its phone and propellers, side-on). A 5 m/s wind pushes with 0.75 N (a tenth of the weight)."""
 
 
 @dataclass
@@ -57,6 +60,8 @@ class Vehicle:
         self.motors = Motors(params.motor_time_constant if motor_lag else 0.0, 0.0, params.motor_force_max, dt)
         self._drag = np.array(params.linear_drag)
         self._has_drag = bool(self._drag.any())
+        self._wind_w: np.ndarray | None = None
+        self.wind_drag = WIND_DRAG_KG_PER_M
         self.t = 0.0
         self.state = self._read()
 
@@ -76,6 +81,13 @@ class Vehicle:
         """Commanded motor forces (4,) [N]; limits and lag apply."""
         self.motors.command(u)
 
+    def set_wind(self, wind_w: np.ndarray | None) -> None:
+        """The air's velocity (3,) [m/s] NED from now on (None or zeros: still air). Its force on the body is
+        the quadratic drag at the air-relative velocity minus the still-air drag, F = k (|w - v| (w - v) +
+        |v| v), k = ``wind_drag`` [kg/m]: zero in still air, where the body's drag stays the linear_drag
+        model's, and k |w|^2 toward the wind's direction at rest."""
+        self._wind_w = None if wind_w is None or not np.any(wind_w) else np.asarray(wind_w, float)
+
     def apply_forces(self) -> list[float]:
         """Apply this step's rotor and drag forces to the body (before stepSimulation). Returns f (4) [N]."""
         f1, f2, f3, f4 = f = self.motors.step()
@@ -92,6 +104,14 @@ class Vehicle:
             R_pb = np.array(pb.getMatrixFromQuaternion(q)).reshape(3, 3)
             drag_flu = -self._drag * (R_pb.T @ np.asarray(lin))  # D diag(c) D = diag(c): same in FLU and FRD
             pb.applyExternalForce(self.body, -1, drag_flu.tolist(), (0.0, 0.0, 0.0), pb.LINK_FRAME,
+                                  physicsClientId=c)
+        if self._wind_w is not None:
+            lin, _ = pb.getBaseVelocity(self.body, physicsClientId=c)
+            pos, _ = pb.getBasePositionAndOrientation(self.body, physicsClientId=c)
+            v = frames.vec_p_to_w(np.asarray(lin, float))
+            rel = self._wind_w - v
+            f_w = self.wind_drag * (np.linalg.norm(rel) * rel + np.linalg.norm(v) * v)
+            pb.applyExternalForce(self.body, -1, frames.vec_w_to_p(f_w).tolist(), pos, pb.WORLD_FRAME,
                                   physicsClientId=c)
         return f
 
