@@ -6,23 +6,26 @@ Policy (thresholds in :class:`FailsafeOptions`, defaults in brackets). Each heal
 drives; every action is logged with its time and cause (``actions``) and ends up in the run's metrics.json
 ``failsafe`` block:
 
-- Keyframes that see ``min_tracks`` [5] feature tracks (the ones the estimator used, once it has used any), a
-  plausible covariance and speed, IMU samples without jumps: **keep flying**.
+- Keyframes that see ``min_tracks`` [5] feature tracks and use as many landmarks, a plausible covariance and
+  speed, IMU samples without jumps: **keep flying**.
 - An IMU sample that jumps from the last good one by more than ``imu_accel_jump_mps2`` [20 m/s^2] or
   ``imu_gyro_jump_radps`` [3 rad/s] (a spike; the innovation test on the IMU, :class:`ImuGate`): **keep
   flying** on the last good sample in its place ("reject_imu"), at most ``imu_max_held`` [10] in a row.
 - A landmark observation far from its prediction: **keep flying** without it (the smoother's own innovation
   gate, counted in its health).
-- No seeing keyframe for ``hold_after_s`` [0.5 s] (a blackout, lost or unusable frames, a feature-poor view):
-  **hold on the IMU** ("hold_imu"): the mission goes on, flown on the IMU-propagated estimate, for at most
-  ``max_blind_s`` [1.5 s] without a seeing keyframe; "resume" when one returns.
+- No keyframe that sees ``min_tracks`` tracks (a blackout, lost frames, a feature-poor view), or only rejected
+  views (``rejected_view_tracks`` [20] tracks or more of which the estimator uses fewer than ``min_tracks``,
+  once it has used landmarks: on the pad and in the vertical take-off nothing has the parallax), for
+  ``hold_after_s`` [0.5 s]: **hold on the IMU** ("hold_imu"): the mission goes on, flown on the
+  IMU-propagated estimate; "resume" when a keyframe sees and uses them again.
 - The smoother's update fails (GTSAM: an indeterminate system): **re-initialise**: it restarts from the IMU
   prediction of its last good state (its guarded reset). No phone IMU sample for over ``restart_gap_s``
   [0.1 s] (more than the 200 Hz front can integrate): **re-initialise** the 200 Hz filter when the samples
   return, from the last estimate carried at constant velocity (the controller coasted on it meanwhile; the
   backend bridges the gap and keeps its landmarks).
 - ``max_resets`` [3] re-initialisations within ``reset_window_s`` [10 s]: **land**.
-- Still blind after ``max_blind_s``: **land**.
+- No seeing keyframe for ``max_blind_s`` [1.5 s], or rejected views for ``max_rejected_s`` [1.5 s] (the
+  innovation test on the camera: the state disagrees with what it sees): **land**.
 - Position sigma (the covariance's largest axis) above ``max_position_sigma_m`` [0.3 m], an estimate that is
   not finite or faster than ``max_speed_mps`` [8 m/s]: divergence, **land**.
 - No phone IMU sample for ``max_imu_gap_s`` [0.5 s]: **land by the autopilot**: the phone stops sending
@@ -53,7 +56,15 @@ class FailsafeOptions:
     max_blind_s: float = 1.5
     """Longest time without a keyframe whose frame held at least ``min_tracks`` feature tracks [s] [1.5]."""
     min_tracks: int = 5
-    """Fewest feature tracks for a keyframe to count as seeing [5]."""
+    """Fewest feature tracks for a keyframe to count as seeing, and fewest landmarks it must use [5]."""
+    rejected_view_tracks: int = 20
+    """A keyframe whose frame holds this many feature tracks but in which the estimator, once it has used
+    landmarks, uses fewer than ``min_tracks`` of them is a rejected view [20]: the state disagrees with what the
+    camera sees (frames stamped off, a diverging state). Fault-free keyframes that used fewer than 5 held at
+    most 15 tracks (landmark camera, figure-8 at 0.5 and 0.9 m/s, other seeds and textures, noise x1.5); with
+    frames stamped 50 ms off, 30-200."""
+    max_rejected_s: float = 1.5
+    """Longest run of rejected views before the estimate counts as diverged [s] [1.5]."""
     max_position_sigma_m: float = 0.3
     """Largest position standard deviation (the covariance's largest axis) [m] [0.3]."""
     max_resets: int = 3
@@ -109,6 +120,7 @@ class DivergenceMonitor:
         """Every action taken, oldest first: {"t_s", "action" (hold_imu, resume, reinitialise, land), "cause"}."""
         self._t_now = -math.inf  # the last check's time
         self._used_once = False  # the backend has used min_tracks landmarks in a keyframe
+        self.t_used = float(t_start)  # last keyframe that was not a rejected view
 
     def _act(self, t: float, action: str, cause: str) -> None:
         """Log an action at the time it is taken: t [s], or the last check's time if later (a keyframe's
@@ -137,20 +149,19 @@ class DivergenceMonitor:
     def on_keyframe(self, t: float, tracks_used: int, resets: int, cov: np.ndarray | None,
                     cause: str = "", landmarks_used: int | None = None) -> None:
         """tracks_used: the keyframe frame's feature tracks; landmarks_used: how many of them the backend used
-        (got a factor; None: not known). Until the backend first uses ``min_tracks`` of them (on the pad and in
-        the vertical take-off nothing has the parallax to become a landmark) the frame's tracks count as seeing,
-        from then on only the used ones do (tracks the backend cannot use leave it as blind as no tracks).
-        cause: why the estimator last reset (its health's last_error), for the log."""
+        (got a factor; None: not known, then the frame's tracks stand for them). cause: why the estimator last
+        reset (its health's last_error), for the log."""
         o = self.options
-        if landmarks_used is not None and landmarks_used >= o.min_tracks:
-            self._used_once = True
-        seeing = tracks_used if landmarks_used is None or not self._used_once else landmarks_used
-        if seeing >= o.min_tracks:
-            if self.holding and self.reason is None:
-                self._act(t, "resume", f"a keyframe with {seeing} feature tracks again, {t - self.t_seen:.2f} s "
-                                       "after the last one")
-            self.holding = False
+        used = tracks_used if landmarks_used is None else landmarks_used
+        if used >= o.min_tracks:
+            self._used_once = True  # on the pad and in the vertical take-off nothing has the parallax to be used
+        if used >= o.min_tracks or tracks_used < o.rejected_view_tracks or not self._used_once:
+            self.t_used = t  # not a rejected view
+        if tracks_used >= o.min_tracks:
             self.t_seen = t
+        if self.holding and self.reason is None and self._t_blind_since() == t:  # sees and uses them again
+            self._act(t, "resume", f"a keyframe using {used} of {tracks_used} feature tracks")
+            self.holding = False
         for _ in range(resets - self._n_resets):
             self._resets.append(t)
             if self.reason is None:
@@ -163,6 +174,11 @@ class DivergenceMonitor:
             if sigma > o.max_position_sigma_m:
                 self._fail(t, f"position uncertainty {sigma:.2f} m above {o.max_position_sigma_m:g} m")
 
+    def _t_blind_since(self) -> float:
+        """Since when the estimate rides on the IMU alone: the older of the last seeing and the last using
+        keyframe [s]."""
+        return min(self.t_seen, self.t_used)
+
     def check(self, t: float, p_w: np.ndarray, v_w: np.ndarray) -> str | None:
         o = self.options
         self._t_now = max(self._t_now, float(t))
@@ -173,11 +189,15 @@ class DivergenceMonitor:
                 self._fail(t, f"estimated speed {float(np.linalg.norm(v_w)):.1f} m/s above {o.max_speed_mps:g} m/s")
             elif t - self.t_seen > o.max_blind_s:
                 self._fail(t, f"no keyframe with {o.min_tracks} or more feature tracks for {t - self.t_seen:.1f} s")
-            elif not self.holding and t - self.t_seen > o.hold_after_s:
+            elif t - self.t_used > o.max_rejected_s:
+                self._fail(t, f"the estimator used fewer than {o.min_tracks} of the {o.rejected_view_tracks} or more "
+                              f"feature tracks in its keyframes for {t - self.t_used:.1f} s")
+            elif not self.holding and t - self._t_blind_since() > o.hold_after_s:
                 self.holding = True
-                self._act(t, "hold_imu", f"no keyframe with {o.min_tracks} or more feature tracks for "
-                                         f"{t - self.t_seen:.2f} s: flying on the IMU for at most "
-                                         f"{o.max_blind_s:g} s without one")
+                what = "seeing" if self.t_seen <= self.t_used else "using"
+                self._act(t, "hold_imu", f"no keyframe {what} {o.min_tracks} or more feature tracks for "
+                                         f"{t - self._t_blind_since():.2f} s: flying on the IMU for at most "
+                                         f"{max(o.max_blind_s, o.max_rejected_s):g} s without one")
         return self.reason
 
 

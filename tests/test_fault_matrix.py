@@ -27,8 +27,8 @@ T_FAULT = 15.0  # s: during the step experiment's hover at 2 m, 5 s before its x
 OUTCOME = {"camera_blackout": "land", "imu_dropout": "land", "camera_imu_offset": "land"}  # the others complete
 """What each worst setting does (README: Faults and failsafes): a 2 s blackout outlasts the 1.5 s the policy
 rides on the IMU; a 2 s IMU dropout outlasts the 0.5 s the phone coasts, and the autopilot lands; with frames
-stamped 50 ms off, the smoother (its time-offset estimation off, the default) stops using its tracks in the
-step's 4.7 rad/s turns, and the blind failsafe lands."""
+stamped 50 ms off, the smoother (its time-offset estimation off, the default) rejects its views in the step's
+4.7 rad/s turns (uses fewer than 5 of 30-200 tracks), and the failsafe lands."""
 
 
 def _fly(config: FlightConfig):
@@ -88,7 +88,7 @@ def test_frames_stamped_early_are_caught_too():
         {"kind": "camera_imu_offset", "offset_s": -0.05},)).validate()
     mission, r, m = _fly(config)
     assert _check_survived(config, mission, r, m) == "land"
-    assert m["failsafe"]["reason"].startswith("no keyframe with 5 or more feature tracks")
+    assert m["failsafe"]["reason"].startswith("the estimator used fewer than 5 of the 20 or more feature tracks")
 
 
 @pytest.mark.slow

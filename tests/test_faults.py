@@ -277,7 +277,7 @@ def test_the_monitor_logs_hold_resume_reinitialise_and_land_with_their_causes():
     assert m.check(0.6, p, v) is None and not m.actions
     assert m.check(0.75, p, v) is None and m.holding and m.actions[-1]["action"] == "hold_imu"
     m.on_keyframe(0.9, 40, 0, None)
-    assert not m.holding and m.actions[-1]["action"] == "resume" and "0.70 s" in m.actions[-1]["cause"]
+    assert not m.holding and m.actions[-1]["action"] == "resume" and "40 of 40" in m.actions[-1]["cause"]
     assert m.actions[-1]["t_s"] == 0.9
     m.on_keyframe(1.0, 40, 1, None, "IndeterminateLinearSystemException")
     assert m.actions[-1]["action"] == "reinitialise" and "Indeterminate" in m.actions[-1]["cause"]
@@ -287,6 +287,26 @@ def test_the_monitor_logs_hold_resume_reinitialise_and_land_with_their_causes():
     m.on_keyframe(1.3, 40, 3, None)
     assert m.reason.startswith("estimator reset 3 times") and m.actions[-1]["action"] == "land"
     assert [a["t_s"] for a in m.actions] == sorted(a["t_s"] for a in m.actions)
+
+
+def test_a_view_the_estimator_rejects_holds_then_lands_it():
+    m = DivergenceMonitor(0.0)
+    p = v = np.zeros(3)
+    m.on_keyframe(0.2, 40, 0, None, landmarks_used=0)  # the take-off: nothing used yet, the tracks count
+    m.on_keyframe(0.4, 40, 0, None, landmarks_used=2)
+    assert m.check(0.8, p, v) is None and not m.holding
+    m.on_keyframe(1.0, 40, 0, None, landmarks_used=30)  # used from now on
+    for k in range(1, 20):  # then 40 tracks per keyframe, none used
+        m.on_keyframe(1.0 + 0.2 * k, 40, 0, None, landmarks_used=1)
+        if m.check(1.0 + 0.2 * k + 0.01, p, v):
+            break
+    assert m.actions[0]["action"] == "hold_imu" and "no keyframe using 5" in m.actions[0]["cause"]
+    assert m.reason.startswith("the estimator used fewer than 5 of the 20") and 2.5 < m.actions[-1]["t_s"] < 2.8
+    few = DivergenceMonitor(0.0)  # a view with few tracks, most of them not used: not rejected
+    few.on_keyframe(0.2, 40, 0, None, landmarks_used=30)
+    for k in range(1, 20):
+        few.on_keyframe(0.2 + 0.2 * k, 12, 0, None, landmarks_used=3)
+        assert few.check(0.2 + 0.2 * k + 0.01, p, v) is None
 
 
 # ---------------------------------------------------------------------------------------------- options
