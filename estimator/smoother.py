@@ -9,7 +9,8 @@ Why explicit landmarks and not smart factors (both measured; estimator/smoother_
 explicit landmarks held 6-9 mm RMSE where the smart-factor variant reset and diverged; a landmark is a key of its
 own, so it stays in the smoother while it is observed, long after the keyframes that first saw it have been
 marginalised (the bounded-drift requirement of issue 3); and fixed-lag marginalisation of explicit points avoids
-the known smart-factor assertions (gtsam #1976, #1638). A track becomes a landmark once two of its observations inside the window see
+the known smart-factor assertions (gtsam #1976, #1638). Well-observed landmarks outlive the window as
+persistent landmarks (estimator/smoother_persistent.py), and returning tracks are re-identified against them. A track becomes a landmark once two of its observations inside the window see
 it with at least ``min_parallax_deg`` of rotation-compensated parallax (DLT triangulation, reprojection check).
 
 Calibration (off by default): ``estimate_extrinsic`` makes T_bc a variable (projection factors on X(i), E, L(j));
@@ -36,6 +37,7 @@ from estimator.map_search import PatchSearchOptions
 from estimator.smoother_map import LandmarkMap, point_information
 from estimator.smoother_search import SEARCH_ID_BASE, MapSearcher, is_search_id
 from estimator.smoother_options import PriorSigmas, SmootherError, SmootherOptions
+from estimator.smoother_persistent import PersistentLandmarks
 from estimator.types import FeatureFrame, ImuSample, NavEstimate
 
 __all__ = ["Smoother", "SmootherOptions", "PriorSigmas", "SmootherError", "CalibrationEstimate"]
@@ -52,6 +54,18 @@ _ACCESSOR = {"x": "atPose3", "e": "atPose3", "w": "atPose3", "b": "atConstantBia
 def value_of(vals: gtsam.Values, k: int):
     """The value of key k of the smoother's graph, by its symbol letter."""
     return getattr(vals, _ACCESSOR[chr(gtsam.Symbol(k).chr())])(k)
+
+
+def marginal_covariance(isam: gtsam.ISAM2, keys: list[int]) -> np.ndarray:
+    """The joint marginal covariance of ``keys`` (in that order, blocks in each key's tangent space) of the iSAM2
+    problem: its factors linearised at its linearisation point and eliminated with the keys last. Raises
+    RuntimeError (GTSAM's) when the system is indeterminate."""
+    lin = isam.getFactorsUnsafe().linearize(isam.getLinearizationPoint())
+    q = gtsam.Ordering()
+    for k in keys:
+        q.push_back(k)
+    R, _ = lin.marginalMultifrontalBayesNet(q).matrix()
+    return np.linalg.inv(R.T @ R)
 
 
 class Recording:
@@ -142,6 +156,9 @@ class Smoother:
         self._lm_meta: dict[int, dict] = {}  # landmark -> descriptor, map id, information, keyframes seen
         self._reid_now: dict[int, int] = {}
         self.map = LandmarkMap(o.reid_radius, o.reid_max_hamming, o.reid_ratio, o.map_max_points)
+        if o.persistent_landmarks < 0:
+            raise SmootherError(f"persistent_landmarks must be >= 0, got {o.persistent_landmarks}")
+        self._persist = PersistentLandmarks(o.persistent_landmarks, o.reid_radius, o.reid_max_hamming, o.reid_ratio)
         self._searcher = MapSearcher(camera, PatchSearchOptions(), o.map_search_max) \
             if camera is not None and o.map_search else None
         self._frame_uv: np.ndarray | None = None  # the keyframe's pixels and image, for map references
@@ -156,7 +173,7 @@ class Smoother:
         self.health = {"tracks_used": 0, "landmarks_alive": 0, "resets": 0, "last_update_ms": 0.0,
                        "keyframes": 0, "imu_extrapolated": 0, "covariance_failures": 0, "gated": 0,
                        "map_points": 0, "reidentified": 0, "reidentified_total": 0,
-                       "map_searched": 0, "map_found": 0, "last_error": ""}
+                       "map_searched": 0, "map_found": 0, "persistent": 0, "last_error": ""}
         if self._calib:
             self.health["calibration"] = self.calibration().as_health()
 
@@ -224,6 +241,7 @@ class Smoother:
         self._lm_t = {}  # landmark (track id) -> its newest stamp in the smoother (time [s] or keyframe index)
         self._lm_p = {}
         self._lm_meta = {}
+        self._persist.clear()
         self.map.bound.clear()
         self._kf_t = {i: s0}
         self._kf_obs = {}
@@ -276,7 +294,7 @@ class Smoother:
         self._since_kf = 0
         if self.options.keyframe_flow > 0:
             self._kf_obs = dict(zip(ids.tolist(), xy))
-        desc = frame.descriptors if self.options.landmark_map else None
+        desc = frame.descriptors if self.options.landmark_map or self.options.persistent_landmarks else None
         self._frame_uv = np.asarray(frame.uv, float) if image is not None else None
         self._frame_image = image if self._searcher is not None else None
         try:
@@ -370,6 +388,8 @@ class Smoother:
         if self._frame_image is not None:
             ids, xy, desc = self._search_map(i, ids, xy, desc)
         used = self._vision_factors(i, ids, xy, desc, g, vals, stamps)
+        if self._persist.capacity:
+            self._hold_persistent(s, stamps)
         try:
             self._update(g, vals, stamps)
             est = self._read(i, t)
@@ -384,6 +404,7 @@ class Smoother:
         for j in [j for j, tl in self._lm_t.items() if tl < s - self._lag]:  # marginalised by this update
             self._retire(j, t)
         h["map_points"] = len(self.map)
+        h["persistent"] = len(self._persist)
         self._lm_t = {j: tl for j, tl in self._lm_t.items() if tl >= s - self._lag}
         self._lm_p = {j: p for j, p in self._lm_p.items() if j in self._lm_t}
         h["landmarks_alive"] = len(self._lm_t)  # in the smoother, observed now or within the window
@@ -409,6 +430,9 @@ class Smoother:
         # a re-identified map point may sit as far from its prediction as the drift it corrects (the search
         # radius): its appearance, not the gate, vouches for it
         gate_map = max(gate, o.reid_radius)
+        returned = {}  # row -> the new track's own Track, for rows re-identified with a persistent landmark
+        if self._persist.capacity:
+            ids, returned = self._reidentify_persistent(ids, xy, desc, cam(i))
         reid = self._reidentify(ids, xy, desc, cam(i))
         for row, j in enumerate(ids.tolist()):  # map points found by the search
             if is_search_id(j) and j not in self._tracks:
@@ -420,7 +444,17 @@ class Smoother:
         self.health["reidentified"] = len(reid)
         self.health["reidentified_total"] += len(reid)
         for row, (j, m) in enumerate(zip(ids.tolist(), xy)):
-            tr = self._tracks.get(j) or Track()
+            if row in returned:  # a persistent landmark seen again: the new track's observations join it
+                tracks[j] = Track(in_graph=True)
+                for k, q in [(k, q) for k, q in returned[row].obs if k in self._kf_t] + [(i, m)]:
+                    if reprojection_error(self._lm_p[j], *cam(k), q) <= gate_map:
+                        g.add(self._proj(q, k, j))
+                        self._observed(j, k, cam)
+                stamps[L(j)] = self._lm_t[j] = self._kf_t[i]
+                self._persist.seen(j, self._kf_t[i], self._lm_p[j])
+                used += 1
+                continue
+            tr = self._tracks.get(j) or Track(in_graph=j in self._persist)
             tracks[j] = tr
             if desc is not None and tr.descriptor is None:
                 tr.descriptor = desc[row]
@@ -437,6 +471,8 @@ class Smoother:
                 g.add(self._proj(m, i, j))
                 self._observed(j, i, cam)
                 stamps[L(j)] = self._lm_t[j] = self._kf_t[i]
+                if j in self._persist:
+                    self._persist.seen(j, self._kf_t[i], self._lm_p[j])
                 used += 1
                 continue
             if row in reid:
@@ -489,11 +525,52 @@ class Smoother:
         meta["info"] += point_information(self._lm_p[j], *cam(k), self.options.pixel_sigma)
         meta["n"] += 1
 
+    def _reidentify_persistent(self, ids: np.ndarray, xy: np.ndarray, desc, cam_i) -> tuple[np.ndarray, dict]:
+        """The frame's ids with aliased tracks as their persistent landmark's id, new tracks re-identified with
+        a free persistent landmark included; and {row: the new track's Track} for this keyframe's re-ids."""
+        ids = self._persist.translate(ids)
+        if desc is None or not len(self._persist):
+            return ids, {}
+        rows = [r for r, j in enumerate(ids.tolist()) if not is_search_id(j) and j not in self._lm_t
+                and not ((tr := self._tracks.get(j)) is not None and (tr.in_graph or tr.rejected))]
+        if not rows:
+            return ids, {}
+        o = self.options
+        tids = [int(ids[r]) for r in rows]
+        found = self._persist.match(cam_i[0], cam_i[1], tids, xy[rows], desc[rows], set(ids.tolist()),
+                                    o.min_depth, o.max_depth)
+        if not found:
+            return ids, {}
+        ids = ids.copy()
+        returned = {}
+        for r, tid in zip(rows, tids):
+            if tid in found:
+                ids[r] = found[tid]
+                returned[r] = self._tracks.get(tid) or Track()
+        self.health["reidentified_total"] += len(found)
+        return ids, returned
+
+    def _hold_persistent(self, s: float, stamps: dict) -> None:
+        """Before an update: landmarks the window would now drop that are well observed and have an appearance
+        descriptor become persistent (up to the capacity; the one seen longest ago makes room), and every
+        persistent landmark is re-stamped to s so that the fixed lag keeps it."""
+        o = self.options
+        for j in [j for j, tl in self._lm_t.items() if tl < s - self._lag and j not in self._persist]:
+            meta = self._lm_meta.get(j)
+            if meta is None or meta["desc"] is None or meta["n"] < o.map_min_keyframes or meta["mid"] is not None:
+                continue
+            cov = np.linalg.inv(meta["info"] + 1e-9 * np.eye(3))
+            if np.sqrt(np.max(np.linalg.eigvalsh(cov))) > o.map_max_sigma:
+                continue
+            self._persist.admit(j, self._lm_p[j], meta["desc"], self._lm_t[j])
+        for j in self._persist.last_seen:
+            stamps[L(j)] = self._lm_t[j] = s
+
     def _reidentify(self, ids, xy, desc, cam_i) -> dict[int, int]:
         """Rows of the frame whose (new) track is re-identified with a free map point -> map id."""
-        if desc is None or not len(self.map):
+        if desc is None or not len(self.map) or not self.options.landmark_map:
             return {}
-        rows = [r for r, j in enumerate(ids.tolist()) if not is_search_id(j)
+        rows = [r for r, j in enumerate(ids.tolist()) if not is_search_id(j) and j not in self._lm_t
                 and not ((tr := self._tracks.get(j)) is not None and (tr.in_graph or tr.rejected))]
         if not rows:
             return {}
@@ -526,10 +603,13 @@ class Smoother:
     def _retire(self, j: int, t: float) -> None:
         """Landmark j leaves the window: keep it in the map (or refresh its map point) if well observed."""
         o = self.options
+        self._persist.drop(j)
         meta = self._lm_meta.pop(j, None)
         p_w = self._lm_p.get(j)
         if meta is None or p_w is None:
             return
+        if not o.landmark_map:  # descriptors kept for persistence only: the prior map takes search points
+            meta = dict(meta, desc=None)
         mid = meta["mid"]
         if mid is not None:  # a re-identified point: its estimate already fused the map prior
             if mid not in self.map.points:
@@ -642,6 +722,7 @@ class Smoother:
         for j in self._lm_t:
             if est.exists(L(j)):
                 self._lm_p[j] = est.atPoint3(L(j))
+        self._persist.refresh(self._lm_p)
         pose, v, b = est.atPose3(X(i)), est.atVector(V(i)), est.atConstantBias(B(i))
         self._calib_sigma = (None, None)
         o = self.options
@@ -660,23 +741,27 @@ class Smoother:
 
     def _covariance(self, i: int, pose: gtsam.Pose3) -> np.ndarray | None:
         """Joint marginal (9, 9) of [rotation, position (body frame, as Pose3), velocity (rotated into the body
-        frame, as GTSAM's NavState)] of keyframe i; None (and counted) if GTSAM cannot compute it."""
+        frame, as GTSAM's NavState)] of keyframe i; None (and counted) if GTSAM cannot compute it.
+
+        Why not ``ISAM2.jointMarginalCovariance``: the fixed lag's ordering leaves the newest keys deep in the
+        Bayes tree, and the shortcuts to the root cost more than eliminating the window again with the query
+        keys last (the same linear system, so the same numbers to 1e-10; measured on the landmark camera with
+        40 persistent landmarks: 7 against 14 ms median, 14 against 84 ms p99; tests/test_smoother.py)."""
         o = self.options
         calib = [k for k, on in ((E_KEY, o.estimate_extrinsic), (D_KEY, o.estimate_time_offset)) if on]
+        keys = [X(i), V(i)] + calib
         try:
-            if not calib:
-                J = self._smoother.getISAM2().jointMarginalCovariance([X(i), V(i)]).fullMatrix()
-            else:  # one joint marginal with the calibration keys: about 5 ms less than two (measured)
-                M = self._smoother.getISAM2().jointMarginalCovariance([X(i), V(i)] + calib)
-                J = np.block([[M.at(X(i), X(i)), M.at(X(i), V(i))], [M.at(V(i), X(i)), M.at(V(i), V(i))]])
-                s = {k: np.sqrt(np.diag(M.at(k, k))) for k in calib}
-                self._calib_sigma = (s.get(E_KEY), float(s[D_KEY][0]) if D_KEY in s else None)
+            M = marginal_covariance(self._smoother.getISAM2(), keys)
         except RuntimeError:
             self.health["covariance_failures"] += 1
             return None
+        dims = np.cumsum([0, 6, 3] + [6 if k == E_KEY else 1 for k in calib])
+        if calib:
+            s = {k: np.sqrt(np.diag(M[dims[n + 2]:dims[n + 3], dims[n + 2]:dims[n + 3]])) for n, k in enumerate(calib)}
+            self._calib_sigma = (s.get(E_KEY), float(s[D_KEY][0]) if D_KEY in s else None)
         T = np.eye(9)
         T[6:, 6:] = pose.rotation().matrix().T
-        return T @ J @ T.T
+        return T @ M[:9, :9] @ T.T
 
     def _reset(self, pred: NavEstimate, i: int, why: str, t0: float) -> NavEstimate:
         """GTSAM failed: restart the smoother at keyframe i from the IMU prediction of the last good state."""

@@ -105,6 +105,15 @@ class SmootherOptions:
     priors ignore their correlation with the poses and the covariance turns overconfident (10-seed position
     NEES 2.9 without, 15 with); with the rendered camera ORB re-identifies few returning points (views of one
     point differ by ~100 of 256 bits) and it gains little (0.9 m/s: 14/15/7 -> 10/14/5 mm, 0.5 m/s: none)."""
+    persistent_landmarks: int = 40
+    """Most landmarks kept as variables beyond the pose window (estimator/smoother_persistent.py): a landmark
+    the window would drop that was seen in ``map_min_keyframes`` keyframes, with a position sigma under
+    ``map_max_sigma`` and an appearance descriptor, stays in the smoother, and new tracks are re-identified
+    against the free ones (``reid_*``), adding factors on the same key. 0: off. Measured (landmark camera,
+    default sensors, open-loop recordings of the six paper experiments, seed 0, ATE mm 0 -> 40 -> 80): step
+    6.7 / 6.6 / 6.3, figure-8 0.5 m/s 28.1 / 13.7 / 14.6, 0.9 m/s 12.2 / 6.6 / 6.7, 1.8 m/s 10.5 / 7.8 / 7.4,
+    2.3 m/s 16.7 / 10.1 / 9.5, ces 6.6 / 6.2 / 6.3 (seed 1 with 40: 4.5, 6.3, 4.3, 5.5, 8.1, 8.0); keyframe
+    CPU about the same as without at 40 (the covariance by re-elimination), more at 80."""
     reid_radius: float = 10.0 / 228.5
     """Re-identification search radius around a map point's predicted projection (normalised units) [-]."""
     reid_max_hamming: int = 64

@@ -244,7 +244,8 @@ class VioStateSource:
         self._update(ff, gray)
 
 
-SMOOTHER_IMAGE_CHANGES: dict = {"pixel_sigma": 3.0 / 228.5, "huber_k": 1.0, "gate_sigmas": 2.0}
+SMOOTHER_IMAGE_CHANGES: dict = {"pixel_sigma": 3.0 / 228.5, "huber_k": 1.0, "gate_sigmas": 2.0,
+                                "persistent_landmarks": 0}
 """What :func:`smoother_options_for_images` changes from SmootherOptions() for KLT tracks on rendered images, and
 why. Measured on recorded rendered flights (truth-controlled, seed 0: figure-8 at 0.5, 0.9, 1.8, 2.3 m/s and the
 step; seeds 1-2 at 0.9 m/s) replayed through this class as a rendered flight feeds it (images, map search on);
@@ -259,7 +260,10 @@ ATE [mm] / position NEES, SmootherOptions() -> these: 0.9 m/s 14.6 / 9.9 -> 14.1
   sqrt(frame)) on top changed nothing measurable.
 - ``gate_sigmas`` 2 (a 6 px gate): the gate is in sigmas; at 3 px and 6 sigmas (18 px) it lets the slipping
   tracks through, which at 1.8 / 2.3 m/s costs 24.5 / 27.4 mm ATE (gate 1 sigma: 15.4 / 18.0 mm).
-- ``huber_k`` 1.0: 0.5-2 mm better ATE than 1.5 at 3 px, NEES the same."""
+- ``huber_k`` 1.0: 0.5-2 mm better ATE than 1.5 at 3 px, NEES the same.
+- ``persistent_landmarks`` 0: ORB views of one rendered point differ too much to re-identify it, and the points
+  kept in the smoother are then missing from the searched map: 0.9 m/s seed 0 ATE 14.1 mm without, 18.2 mm
+  with 40 (and 4x the keyframe time); the map search bounds the drift on images."""
 
 
 def smoother_options_for_images(**changes) -> SmootherOptions:

@@ -19,7 +19,8 @@ from sim.world import build_room
 
 
 def fly(ideal: bool, duration: float, seed: int = 0, speed: float = 0.9) -> dict:
-    """Fly the figure-8 in lockstep; return the 200 Hz log and the camera frames as FeatureFrames."""
+    """Fly the figure-8 in lockstep; return the 200 Hz log, the camera frames as FeatureFrames and the true
+    association (landmark_of: track id -> index of the room's landmark; for tests only)."""
     model = CameraModel()
     cam_opts = LandmarkCameraOptions(noise_sigma_px=0.0) if ideal else LandmarkCameraOptions()
     obs = []
@@ -35,7 +36,8 @@ def fly(ideal: bool, duration: float, seed: int = 0, speed: float = 0.9) -> dict
     frames = [FeatureFrame(o.t_capture, o.track_ids, o.uv, model.pixels_to_normalised(o.uv), descriptors=o.descriptors)
               for o in obs]
     imu = [ImuSample(float(t), a, g) for t, a, g in zip(log["t"], log["imu_accel_b"], log["imu_gyro_b"])]
-    return {"log": log, "frames": frames, "imu": imu}
+    landmark_of = {int(j): int(k) for o in obs for j, k in zip(o.track_ids, o.landmark_index)}
+    return {"log": log, "frames": frames, "imu": imu, "landmark_of": landmark_of}
 
 
 def replay(data: dict, smoother, t_start: float, t_end: float = float("inf"), latency: float = 0.02):

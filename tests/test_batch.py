@@ -36,7 +36,9 @@ def data():
 
 @pytest.fixture(scope="module")
 def flown(data):
-    sm, kfs, links = run(data, Smoother(SmootherOptions(record_graph=True, landmark_map=True)))
+    # the prior map's path: its priors and their merging are what these tests check (persistent landmarks would
+    # keep those points in the smoother instead; tests/test_smoother_persistent.py has their batch)
+    sm, kfs, links = run(data, Smoother(SmootherOptions(record_graph=True, landmark_map=True, persistent_landmarks=0)))
     assert sm.health["resets"] == 0
     return sm, kfs, links
 
@@ -113,7 +115,8 @@ def test_a_recording_with_a_guarded_reset(data, monkeypatch):
         real(self, g, vals, stamps)
 
     monkeypatch.setattr(Smoother, "_update", flaky)
-    sm, kfs, links = run(data, Smoother(SmootherOptions(record_graph=True, landmark_map=True)), t_end=12.0)
+    sm, kfs, links = run(data, Smoother(SmootherOptions(record_graph=True, landmark_map=True, persistent_landmarks=0)),
+                         t_end=12.0)
     assert sm.health["resets"] == 1
     res = optimize_batch(sm.recorded, same_point=links)
     assert res.keyframes == sm.health["keyframes"] + sm.health["resets"] + 1
