@@ -155,6 +155,7 @@ class Smoother:
         self._lm_p: dict[int, np.ndarray] = {}  # newest estimates of the landmarks in the smoother
         self._lm_meta: dict[int, dict] = {}  # landmark -> descriptor, map id, information, keyframes seen
         self._reid_now: dict[int, int] = {}
+        self._searched_persistent: set[int] = set()  # persistent landmarks the map search found in this keyframe
         self.map = LandmarkMap(o.reid_radius, o.reid_max_hamming, o.reid_ratio, o.map_max_points)
         if o.persistent_landmarks < 0:
             raise SmootherError(f"persistent_landmarks must be >= 0, got {o.persistent_landmarks}")
@@ -385,6 +386,8 @@ class Smoother:
         self._kf_pose[i] = pose_pred
         if self._calib:
             self._calibration_factors(i, t, s, pred, g, vals, stamps)
+        ids = self._persist.translate(ids)  # tracks that re-identified a persistent landmark carry its id
+        self._searched_persistent = set()
         if self._frame_image is not None:
             ids, xy, desc = self._search_map(i, ids, xy, desc)
         used = self._vision_factors(i, ids, xy, desc, g, vals, stamps)
@@ -454,13 +457,15 @@ class Smoother:
                 self._persist.seen(j, self._kf_t[i], self._lm_p[j])
                 used += 1
                 continue
-            tr = self._tracks.get(j) or Track(in_graph=j in self._persist)
+            # a search observation stands alone (no track to slip): an earlier gated one does not reject it
+            tr = Track(in_graph=True) if j in self._searched_persistent else \
+                self._tracks.get(j) or Track(in_graph=j in self._persist)
             tracks[j] = tr
             if desc is not None and tr.descriptor is None:
                 tr.descriptor = desc[row]
             if tr.rejected:
                 continue
-            gate_j = gate_map if is_search_id(j) else gate
+            gate_j = gate_map if is_search_id(j) or j in self._searched_persistent else gate
             if tr.in_graph and j in self._lm_p and reprojection_error(self._lm_p[j], *cam(i), m) > gate_j:
                 tr.rejected = True
                 self.health["gated"] += 1
@@ -526,9 +531,8 @@ class Smoother:
         meta["n"] += 1
 
     def _reidentify_persistent(self, ids: np.ndarray, xy: np.ndarray, desc, cam_i) -> tuple[np.ndarray, dict]:
-        """The frame's ids with aliased tracks as their persistent landmark's id, new tracks re-identified with
-        a free persistent landmark included; and {row: the new track's Track} for this keyframe's re-ids."""
-        ids = self._persist.translate(ids)
+        """The frame's ids (aliased tracks already as their landmark's id) with the new tracks re-identified
+        with a free persistent landmark by appearance as its id; and {row: the new track's Track} for these."""
         if desc is None or not len(self._persist):
             return ids, {}
         rows = [r for r, j in enumerate(ids.tolist()) if not is_search_id(j) and j not in self._lm_t
@@ -557,12 +561,13 @@ class Smoother:
         o = self.options
         for j in [j for j, tl in self._lm_t.items() if tl < s - self._lag and j not in self._persist]:
             meta = self._lm_meta.get(j)
-            if meta is None or meta["desc"] is None or meta["n"] < o.map_min_keyframes or meta["mid"] is not None:
+            if meta is None or meta["n"] < o.map_min_keyframes or meta["mid"] is not None or \
+                    (meta["desc"] is None and meta.get("ref") is None):
                 continue
             cov = np.linalg.inv(meta["info"] + 1e-9 * np.eye(3))
             if np.sqrt(np.max(np.linalg.eigvalsh(cov))) > o.map_max_sigma:
                 continue
-            self._persist.admit(j, self._lm_p[j], meta["desc"], self._lm_t[j])
+            self._persist.admit(j, self._lm_p[j], meta["desc"], self._lm_t[j], meta.get("ref"))
         for j in self._persist.last_seen:
             stamps[L(j)] = self._lm_t[j] = s
 
@@ -583,8 +588,18 @@ class Smoother:
         predicted pose)."""
         o = self.options
         c = self._kf_pose[i].compose(self._T_bc_of(i))
-        s_ids, s_uv, s_xy = self._searcher.observe(self._frame_image, self.map, c.rotation().matrix(),
-                                                   c.translation(), o.min_depth, o.max_depth)
+        R_wc, p_wc = c.rotation().matrix(), c.translation()
+        s_ids, s_uv, s_xy = self._searcher.observe(self._frame_image, self.map, R_wc, p_wc, o.min_depth, o.max_depth)
+        if len(self._persist):  # persistent landmarks no track sees now: found, they are observed on their own key
+            busy = self._persist.hold_busy(ids.tolist())
+            try:
+                p_ids, p_uv, p_xy = self._searcher.observe(self._frame_image, self._persist.points, R_wc, p_wc,
+                                                           o.min_depth, o.max_depth)
+            finally:
+                self._persist.release_busy(busy)
+            p_ids = p_ids - SEARCH_ID_BASE
+            self._searched_persistent = set(p_ids.tolist())
+            s_ids, s_uv, s_xy = np.concatenate([s_ids, p_ids]), np.concatenate([s_uv, p_uv]), np.concatenate([s_xy, p_xy])
         self.health["map_searched"], self.health["map_found"] = self._searcher.searched, self._searcher.found
         if not len(s_ids):
             return ids, xy, desc
@@ -656,7 +671,8 @@ class Smoother:
             mid = self._lm_meta.get(j, {}).get("mid")
             ids.append(j if mid is None else mid)
             pts.append(p)
-            seen.append(self._lm_t.get(j) == now)
+            # (a persistent landmark is re-stamped at every keyframe: observed only if it was seen now)
+            seen.append(self._lm_t.get(j) == now and self._persist.last_seen.get(j, now) == now)
         live = set(ids)
         for mid, mp in self.map.points.items():
             if mid not in live:  # a map point bound to a window landmark is shown at the landmark's estimate

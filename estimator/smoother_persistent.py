@@ -51,16 +51,30 @@ class PersistentLandmarks:
             return ids
         return np.array([self.alias.get(j, j) for j in ids.tolist()], dtype=ids.dtype)
 
-    def admit(self, j: int, p_w: np.ndarray, descriptor: np.ndarray | None, t: float) -> int | None:
-        """Keep landmark j (its estimate p_w (3,) [m], descriptor (32,) uint8) in the smoother; when full, the
-        one seen longest ago makes room: its id is returned (the caller lets the window drop it)."""
+    def admit(self, j: int, p_w: np.ndarray, descriptor: np.ndarray | None, t: float,
+              reference=None) -> int | None:
+        """Keep landmark j (its estimate p_w (3,) [m], descriptor (32,) uint8 or None, the map search's reference
+        patch or None) in the smoother; when full, the one seen longest ago makes room: its id is returned (the
+        caller lets the window drop it)."""
         out = None
         if len(self.last_seen) >= self.capacity:
             out = min(self.last_seen, key=self.last_seen.get)
             self.drop(out)
         self.last_seen[j] = float(t)
-        self.points.keep(j, p_w, np.zeros((3, 3)), descriptor, t)
+        self.points.keep(j, p_w, np.zeros((3, 3)), descriptor, t, reference)
         return out
+
+    def hold_busy(self, ids: list[int]) -> list[int]:
+        """Mark the persistent landmarks among ids (observed by a track now) as taken, so that neither the
+        appearance match nor the map search observes them twice; returns them for :meth:`release_busy`."""
+        held = [j for j in ids if j in self.last_seen and j not in self.points.bound]
+        for j in held:
+            self.points.bound[j] = j
+        return held
+
+    def release_busy(self, held: list[int]) -> None:
+        for j in held:
+            self.points.bound.pop(j, None)
 
     def drop(self, j: int) -> None:
         """Landmark j no longer persists (evicted, or gone from the smoother)."""
@@ -88,14 +102,11 @@ class PersistentLandmarks:
         {track id: landmark id} and records the aliases."""
         if not tids or not self.last_seen:
             return {}
-        held = {j for j in busy if j in self.last_seen and j not in self.points.bound}
-        for j in held:  # observed by their own track now: not free
-            self.points.bound[j] = j
+        held = self.hold_busy(list(busy))  # observed by their own track now: not free
         try:
             found = self.points.match(R_wc, p_wc, xy, desc, min_depth, max_depth)
         finally:
-            for j in held:
-                self.points.bound.pop(j, None)
+            self.release_busy(held)
         out = {}
         for row, mid in found:
             tid = tids[row]

@@ -303,7 +303,9 @@ def _estimation_html(m: dict[str, Any]) -> str:
     if est.get("batch_ate_m") is not None or batch:
         rows = [["against Vicon", _num(batch.get("fixed_lag_ate_m", _get(est, "vio", "ate_m"))),
                  _num(est.get("batch_ate_m"))],
-                ["against the truth", _num(batch.get("fixed_lag_ate_true_m")), _num(batch.get("batch_ate_true_m"))]]
+                ["against the truth", _num(batch.get("fixed_lag_ate_true_m")), _num(batch.get("batch_ate_true_m"))],
+                ["smoothed (each keyframe as it left the window), against Vicon",
+                 _num(batch.get("fixed_lag_smoothed_ate_m")), _num(est.get("batch_ate_m"))]]
         note = f" ({batch['error']})" if batch.get("error") else ""
         out += _table(["ATE at the tracking-phase keyframes", "fixed-lag (m)", "batch (m)"], rows,
                       f"Optimality: the fixed-lag smoother against the whole recorded graph optimised at once{note}")

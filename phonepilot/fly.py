@@ -181,18 +181,22 @@ def _batch_metrics(result, t_lo: float, t_hi: float, gt: PoseTrajectory, truth: 
     recording = (result.estimator or {}).get("recording")
     if recording is None:
         return None, {"error": "no recorded graph (run_flight(record_graph=False))"}
-    from estimator.batch import BatchError, batch_ate, optimize_batch
+    from estimator.batch import BatchError, batch_ate, keyframe_estimates, optimize_batch
     fixed = [e for e in _vio_estimates(result) if t_lo <= e.t <= t_hi]  # the online keyframe estimates
+    # the fixed-lag's last value of each keyframe (as it left the window, smoothed by the window after it)
+    smoothed = [e for e in keyframe_estimates(recording.latest, recording.keyframe_t) if t_lo <= e.t <= t_hi]
     t0 = time.perf_counter()
     try:
         res = optimize_batch(recording)
         wall = time.perf_counter() - t0
         vicon = batch_ate(recording, gt.t, gt.p_w, fixed_lag=fixed, batch=res)
         true = batch_ate(recording, truth.t, truth.p_w, fixed_lag=fixed, batch=res)
+        lagged = batch_ate(recording, gt.t, gt.p_w, fixed_lag=smoothed, batch=res) if smoothed else None
     except BatchError as e:
         return None, {"error": str(e)}
     return vicon["batch_ate_m"], {
         "keyframes": vicon["keyframes"], "fixed_lag_ate_m": vicon["fixed_lag_ate_m"],
+        "fixed_lag_smoothed_ate_m": None if lagged is None else lagged["fixed_lag_ate_m"],
         "fixed_lag_ate_true_m": true["fixed_lag_ate_m"], "batch_ate_true_m": true["batch_ate_m"],
         "iterations": res.iterations, "error_before": res.error_before, "error_after": res.error_after,
         "wall_s": wall}

@@ -171,6 +171,7 @@ def test_closed_loop_on_the_smoother_flies_the_fast_figure8(tmp_path):
     assert est["batch_ate_m"] > 0.0 and est["batch"]["keyframes"] == vio["n_samples"]
     assert est["batch"]["fixed_lag_ate_m"] == pytest.approx(vio["ate_m"], rel=1e-9)  # same keyframes, same Vicon
     assert est["batch"]["error_after"] <= est["batch"]["error_before"]
+    assert 0.0 < est["batch"]["fixed_lag_smoothed_ate_m"] < 0.03
     tm = m["timing"]
     assert tm["frontend_ms"] == {"median": None, "p99": None}  # the landmark camera has no front end
     for key in ("backend_keyframe_ms", "front_us"):
