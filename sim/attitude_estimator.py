@@ -90,14 +90,18 @@ class AttitudeEstimator:
                 break
         if R_then is None:
             return False
+        # orthonormal first: C = R X R^T is a rotation only for a rotation R, and a delayed pose corrects the
+        # history it is compared with again and again (the drift from orthogonality grew tenfold every 20 ms
+        # with 20 ms-old poses and diverged within a second)
+        R_then = so3.orthonormalize(R_then)
         e = _rotation_error(R_then, R_meas)
         interval = min(max(t_rx - self.t_external, self.dt), o.external_timeout_s)
         gain = min(o.k_external * interval, 1.0)
         C = R_then @ so3.exp(gain * e) @ R_then.T  # the body-frame correction of that time, in the world
-        self.R_wb = C @ self.R_wb
+        self.R_wb = so3.orthonormalize(C @ self.R_wb)
         for i in range(i_then, len(self._history)):
             t_h, R_h = self._history[i]
-            self._history[i] = (t_h, C @ R_h)
+            self._history[i] = (t_h, so3.orthonormalize(C @ R_h))
         self.b_gyro = self.b_gyro - o.k_bias * interval * e
         self.t_external = t_rx
         self._t_meas_last = t_meas

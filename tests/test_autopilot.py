@@ -106,3 +106,24 @@ def test_a_delayed_pose_is_compared_with_the_estimate_of_its_time():
     t_now = 200 * dt
     assert est.fuse_external(t_now - 0.020, truth[round(t_now - 0.020, 6)], t_now)
     assert so3.angle_between(est.R_wb, truth[round(t_now, 6)]) < 1e-6
+
+
+def test_a_stream_of_late_poses_converges_and_stays_a_rotation():
+    """Poses at 50 Hz, each 0-50 ms old on arrival (latency plus jitter, as over a lossy radio link): the estimate
+    started 0.6 deg off converges to the truth and stays orthonormal for 10 s (before, 20 ms-old poses made it
+    lose orthogonality tenfold every 20 ms and diverge within a second)."""
+    dt = 2e-3
+    rng = np.random.default_rng(4)
+    for latency, jitter in [(0.02, 0.0), (0.02, 0.03), (0.05, 0.0)]:
+        est = AttitudeEstimator(AttitudeEstimatorOptions(), dt, so3.exp(np.array([0.01, -0.005, 0.0])))
+        queue = []
+        for k in range(5000):
+            t = k * dt
+            est.propagate(t, np.zeros(3), HOVER_F, use_accel=False)
+            if k % 10 == 0:
+                queue.append((t + latency + rng.uniform(0.0, jitter), t))
+            for due, tm in [q for q in queue if q[0] <= t]:
+                queue.remove((due, tm))
+                est.fuse_external(tm, np.eye(3), t)
+            assert np.abs(est.R_wb.T @ est.R_wb - np.eye(3)).max() < 1e-9, (latency, jitter, t)
+        assert so3.angle_between(est.R_wb, np.eye(3)) < 1e-3, (latency, jitter)  # from 11 mrad
