@@ -314,7 +314,7 @@ def test_a_killed_campaign_leaves_no_flight_running_and_resumes_without_reflying
 # ---- real flights ---------------------------------------------------------------------------------------
 
 
-def _cli(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
+def _cli(*args: str, timeout: float = 1500) -> subprocess.CompletedProcess:  # Ray start + 2 flights took > 600 s loaded
     return subprocess.run([sys.executable, "-m", "phonepilot", "campaign", *args], cwd=ROOT, capture_output=True,
                           text=True, timeout=timeout)
 

@@ -214,8 +214,8 @@ def test_calibration_on_with_the_true_values_costs_little_accuracy_at_speed(nois
 def test_injected_time_offset_default_sensors(noisy):
     """Default sensors, 0.9 m/s (the benchmark flight), frames stamped 8 ms early: the time offset comes back
     as 11.8 +- 1.6 ms (8.9 +- 1.6 before the position loop's integral term changed the flight; bound: within 3 of
-    its own sigmas and 5 ms) and the RMSE drops from 20 to 14 mm; with no offset injected the option costs
-    nothing (14.6 mm against 15.0 mm)."""
+    its own sigmas and 5 ms) and the RMSE drops (16.6 to 15.2 mm with the persistent landmarks, which hold the
+    drift the offset caused; 20 to 14 mm without them); with no offset injected the option costs nothing."""
     data = shift_frames(noisy, 0.008)
     _, out_off = run(data, SmootherOptions(), 2.9)
     on, out_on = run(data, replace(SmootherOptions(), estimate_time_offset=True), 2.9)
@@ -223,7 +223,7 @@ def test_injected_time_offset_default_sensors(noisy):
     print("t_d [ms]", 1e3 * c.t_d, "+-", 1e3 * c.t_d_sigma, "RMSE on / off [m]", rmse_norm(out_on),
           rmse_norm(out_off))
     assert abs(c.t_d - 0.008) < min(3.0 * c.t_d_sigma, 0.005)
-    assert rmse_norm(out_on) < 0.85 * rmse_norm(out_off)
+    assert rmse_norm(out_on) < rmse_norm(out_off)
     _, out_off0 = run(noisy, SmootherOptions(), 2.9)
     _, out_on0 = run(noisy, replace(SmootherOptions(), estimate_time_offset=True), 2.9)
     assert rmse_norm(out_on0) < 1.1 * rmse_norm(out_off0)
