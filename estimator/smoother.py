@@ -10,8 +10,9 @@ explicit landmarks held 6-9 mm RMSE where the smart-factor variant reset and div
 own, so it stays in the smoother while it is observed, long after the keyframes that first saw it have been
 marginalised (the bounded-drift requirement of issue 3); and fixed-lag marginalisation of explicit points avoids
 the known smart-factor assertions (gtsam #1976, #1638). Well-observed landmarks outlive the window as
-persistent landmarks (estimator/smoother_persistent.py), and returning tracks are re-identified against them. A track becomes a landmark once two of its observations inside the window see
-it with at least ``min_parallax_deg`` of rotation-compensated parallax (DLT triangulation, reprojection check).
+persistent landmarks (estimator/smoother_persistent.py), and returning tracks are re-identified against them.
+A track becomes a landmark once two of its observations inside the window see it with at least
+``min_parallax_deg`` of rotation-compensated parallax (DLT triangulation, reprojection check).
 
 Calibration (off by default): ``estimate_extrinsic`` makes T_bc a variable (projection factors on X(i), E, L(j));
 ``estimate_time_offset`` adds the camera time offset t_d with a camera pose W(i) per keyframe tied to X(i);
@@ -599,7 +600,8 @@ class Smoother:
                 self._persist.release_busy(busy)
             p_ids = p_ids - SEARCH_ID_BASE
             self._searched_persistent = set(p_ids.tolist())
-            s_ids, s_uv, s_xy = np.concatenate([s_ids, p_ids]), np.concatenate([s_uv, p_uv]), np.concatenate([s_xy, p_xy])
+            s_ids, s_uv = np.concatenate([s_ids, p_ids]), np.concatenate([s_uv, p_uv])
+            s_xy = np.concatenate([s_xy, p_xy])
         self.health["map_searched"], self.health["map_found"] = self._searcher.searched, self._searcher.found
         if not len(s_ids):
             return ids, xy, desc

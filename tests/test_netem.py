@@ -128,7 +128,8 @@ def test_an_outage_drops_everything_in_its_window_and_nothing_outside(echo):
 
 
 @pytest.mark.parametrize("kw, name", [({"loss": 1.5}, "loss"), ({"latency_s": -0.1}, "latency_s"),
-                                      ({"jitter_s": float("nan")}, "jitter_s"), ({"outages": ((2.0, 1.0),)}, "outages")])
+                                      ({"jitter_s": float("nan")}, "jitter_s"),
+                                      ({"outages": ((2.0, 1.0),)}, "outages")])
 def test_bad_settings_are_refused_by_name(kw, name):
     with pytest.raises(NetemError, match=name):
         UdpRelay(("127.0.0.1", 0), ("127.0.0.1", 9), LinkImpairment(**kw))
