@@ -66,7 +66,10 @@ def test_hover_through_lossy_late_links_and_a_ground_link_loss_then_land(tmp_pat
         time.sleep(4.0)  # hovering through both lossy links
         gcs_relay.cut(5.0)  # the ground link is lost
         t_cut = time.monotonic()
-        time.sleep(9.0)
+        time.sleep(7.0)
+        # Heartbeats come at 1 Hz and 30 % are lost: wait for two after the cut (up to 12 s), not a fixed window.
+        while sum(t > t_cut + 5.0 for t, _, _ in watch.heartbeats) < 2 and time.monotonic() < t_cut + 17.0:
+            time.sleep(0.2)
         watch.close()
         s_end, w1 = listener.t_sim, time.monotonic()
         during = [(b, c) for t, b, c in watch.heartbeats if t_cut + 0.3 <= t <= t_cut + 4.8]
