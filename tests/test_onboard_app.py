@@ -2,7 +2,8 @@
 resting IMU, the simulated autopilot on real UDP) with stand-in VIO backends, driven by a ground station over
 UDP: PP_ESTIMATOR reports the estimator, switches it on the ground (a new backend; arming refused until it is
 up), refuses changes while armed or switching, reverts when the new backend fails; both links signed, forged
-autopilot messages dropped and counted in the app's summary; a wrong autopilot key means no arming."""
+autopilot messages dropped and counted in the app's summary (from another address: never decoded; unsigned, a
+faked autopilot HEARTBEAT does not let it arm); a wrong autopilot key means no arming."""
 import os
 import threading
 import time
@@ -132,7 +133,7 @@ class App(OnboardApp):
 class Gcs:
     def __init__(self, port, key):
         self.ep = MavEndpoint(UdpTransport(peer=("127.0.0.1", port)), 255, 190,
-                              signing=MessageSigner(key, SigningOptions(link_id=3)))
+                              signing=None if key is None else MessageSigner(key, SigningOptions(link_id=3)))
         self.texts: list[str] = []
         self._hb = 0.0
         self._inbox: list = []  # received, not yet looked at (a wait returns at its match)
@@ -252,7 +253,8 @@ def test_pp_estimator_switches_on_the_ground_refuses_when_armed_and_reverts_a_fa
         _stop(sim, app, runner, gcs)
     assert not any("forged" in t for t in app.status_log + gcs.texts)
     ap, gl = result["autopilot_link"], result["gcs_link"]
-    assert (ap["unsigned"], ap["bad_signature"], ap["replayed"]) == (2, 1, 0) and ap["accepted_signed"] > 50
+    assert result["autopilot_foreign"] == 3  # from another address than the autopilot's: never decoded
+    assert (ap["unsigned"], ap["bad_signature"], ap["replayed"]) == (0, 0, 0) and ap["accepted_signed"] > 50
     assert ap["key"] == gl["key"] == KEY.fingerprint and gl["accepted_signed"] > 5
     assert result["estimator"] == "smoother" and result["estimator_switches"] == 1
     assert all(b.closed for b in app.backends)
@@ -277,6 +279,51 @@ def test_autopilot_with_another_key_or_none_no_arming(sim_key):
     assert ap["accepted_signed"] == 0
     if sim_key is None:
         assert ap["unsigned"] > 50 and ap["accepted_unsigned"] >= 1  # telemetry dropped, heartbeats let through
+
+
+@pytest.mark.parametrize("peer_only", [True, False])
+def test_unsigned_link_a_faked_autopilot_heartbeat_from_elsewhere_does_not_allow_arming(peer_only):
+    """Unsigned links, an autopilot that never answers, and somebody else sending the phone's autopilot port
+    HEARTBEATs and a STATUSTEXT as system 1 component 1: with the default autopilot_peer_only they are dropped as
+    foreign and arming is refused (no autopilot); without it they pass for the autopilot (the risk it closes)."""
+    sim = StandInSim(None)
+    silent = UdpTransport(bind=("127.0.0.1", 0))  # where the phone thinks the autopilot is
+    opts = OnboardOptions(sensor_port=sim.sensors.address[1], autopilot_port=silent.address[1], gcs_port=0,
+                          estimator="ekf", imu_calibration="none", connect_timeout_s=5.0,
+                          autopilot_peer_only=peer_only)
+    try:
+        app = App(opts, None, None)
+    except BaseException:
+        sim.close()
+        silent.close()
+        raise
+    result = {}
+    runner = threading.Thread(target=lambda: result.update(app.run()), daemon=True)
+    runner.start()
+    gcs = Gcs(app.gcs_address[1], None)
+    deadline = time.monotonic() + 3.0
+    while app.ap_transport.address[1] == 0:  # the phone's port is ephemeral: it exists once the phone has sent
+        assert time.monotonic() < deadline, "the phone sent nothing to the autopilot"
+        time.sleep(0.02)
+    forger = MavEndpoint(UdpTransport(peer=("127.0.0.1", app.ap_transport.address[1])), 1, 1)
+    try:
+        forger.send(forger.mav.statustext_encode(2, b"forged text"))
+        deadline = time.monotonic() + 1.6  # the backend's 1 s of IMU
+        while time.monotonic() < deadline:
+            forger.send(forger.mav.heartbeat_encode(MAV.MAV_TYPE_QUADROTOR, MAV.MAV_AUTOPILOT_PX4, 0, 0, 0))
+            time.sleep(0.05)
+        forger.send(forger.mav.heartbeat_encode(MAV.MAV_TYPE_QUADROTOR, MAV.MAV_AUTOPILOT_PX4, 0, 0, 0))
+        arm = gcs.command(ARM, 1)
+    finally:
+        forger.transport.close()
+        _stop(sim, app, runner, gcs)
+        silent.close()
+    if peer_only:
+        assert arm == MAV.MAV_RESULT_DENIED and any("no messages from the autopilot" in t for t in gcs.texts)
+        assert result["autopilot_foreign"] >= 30 and not any("forged" in t for t in app.status_log)
+    else:
+        assert arm == MAV.MAV_RESULT_ACCEPTED and "autopilot: forged text" in app.status_log
+        assert result["autopilot_foreign"] == 0
 
 
 def test_param_guard_refuses_before_the_value_changes_and_announce_reports_it():

@@ -82,6 +82,11 @@ class OnboardOptions:
     autopilot_host: str = "127.0.0.1"
     autopilot_port: int = 14580
     """The sim's autopilot (MAVLink UDP) [14580]."""
+    autopilot_peer_only: bool = True
+    """Read the autopilot link only from the autopilot's address: datagrams from any other sender to the phone's
+    (ephemeral) port are dropped and counted (``autopilot_foreign``), so that on an unsigned link nobody else can
+    fake the autopilot's HEARTBEAT (arming needs a live autopilot) or its STATUSTEXT [True; False for an autopilot
+    that answers from another address than the one it is sent to]."""
     gcs_host: str = "127.0.0.1"
     gcs_port: int = DEFAULT_GCS_PORT
     """UDP port ground stations connect to (0: any free port, see ``gcs_address``) [14550]."""
@@ -103,10 +108,10 @@ class OnboardOptions:
     connect_timeout_s: float = 30.0
     """How long to wait for the sim's sensor link and HELLO [s] [30]."""
     tlog_path: str | None = None
+    """Write a .tlog of the GCS link [None]."""
     rerun: str | None = None
     """Live view of the VIO backend (phonepilot/onboard/live_view.py): an .rrd path or a rerun viewer URL
     (rerun+http://HOST:PORT/proxy) [None: off]."""
-    """Write a .tlog of the GCS link [None]."""
     record_timing: bool = False
     """Keep every control period (benchmarks) [False: the last 100 000]."""
 
@@ -270,7 +275,7 @@ class OnboardApp:
                                       on_takeoff=self._on_takeoff)
         self.vehicle.autopilot_ok = False  # until the autopilot is heard
         self.wall_autopilot_rx = -math.inf
-        self.ap_transport = UdpTransport(peer=(o.autopilot_host, o.autopilot_port))
+        self.ap_transport = UdpTransport(peer=(o.autopilot_host, o.autopilot_port), peer_only=o.autopilot_peer_only)
         self.phone = Phone(self.params_q, self.vehicle.plan, self.ap_transport, self.gains, signing=autopilot_signer)
         self.gcs_transport = UdpTransport(bind=(o.gcs_host, o.gcs_port), peer=o.gcs_peer)
         self.gcs = GcsServer(self.vehicle, self.gcs_transport, GcsOptions(), params=table,
@@ -509,7 +514,8 @@ class OnboardApp:
     def summary(self) -> dict:
         """Loop health: control periods [ms] (p50, p99, max), |period - 1/imu rate| jitter, missed periods, CPU of
         this process [%], the backend's own numbers, link counters (``gcs_link``, ``autopilot_link``: the signing
-        counts, bridge/signing.py MessageSigner.counts, or None when unsigned)."""
+        counts, bridge/signing.py MessageSigner.counts, or None when unsigned), ``autopilot_foreign``: datagrams to the
+        autopilot link from another sender than the autopilot, dropped."""
         if self.backend is not None and self.backend.alive:
             self.backend.request_stats()
             deadline = time.monotonic() + 2.0
@@ -533,6 +539,7 @@ class OnboardApp:
                 "gcs_handler_errors": self.gcs.handler_errors, "gcs_bad_packets": self.gcs.ep.bad_packets,
                 "gcs_counters": self.gcs.counters(), "busy_refusals": self.vehicle.busy_refusals,
                 "autopilot_bad_packets": self.phone.endpoint.bad_packets,
+                "autopilot_foreign": self.ap_transport.foreign,
                 "gcs_link": _signing_counts(self.gcs.ep), "autopilot_link": _signing_counts(self.phone.endpoint),
                 "failsafe": self.vehicle.failsafe_reason}
 
