@@ -13,7 +13,9 @@ honour: MAVSDK's take-off sends NAV_TAKEOFF with param7 NaN and expects the alti
 MIS_TAKEOFF_ALT (which we have); its mission start is DO_SET_MODE(AUTO, MISSION).
 
 Commands (COMMAND_LONG and COMMAND_INT, each answered by one COMMAND_ACK; a retransmission with
-confirmation > 0 of the command just executed is answered with the same ACK without running it again):
+confirmation > 0 of the command just executed is answered with the same ACK without running it again; a command
+the vehicle answers later (a flight plan being computed, bridge/vehicle_api.py PendingResult) is ACKed when its
+result comes, and a copy of it arriving meanwhile is neither run nor answered: the one ACK answers both):
   COMPONENT_ARM_DISARM   param1 1 arm / 0 disarm, param2 21196 force
   NAV_TAKEOFF            param7 altitude above home [m] (NaN: MIS_TAKEOFF_ALT); COMMAND_INT z in its frame
   NAV_LAND, DO_SET_MODE (param2 main, param3 sub; AUTO.MISSION starts the uploaded mission)
@@ -56,6 +58,8 @@ if TYPE_CHECKING:
     from bridge.signing import MessageSigner
 
 FORCE_DISARM_MAGIC = 21196
+MAX_PENDING_COMMANDS = 8
+"""Commands whose ACK may be withheld at once (bridge/vehicle_api.py PendingResult); more: TEMPORARILY_REJECTED."""
 
 DEFAULT_RATES_HZ: tuple[tuple[str, float], ...] = (
     ("HEARTBEAT", 1.0), ("SYS_STATUS", 1.0), ("EXTENDED_SYS_STATE", 2.0), ("HOME_POSITION", 0.5),
@@ -156,6 +160,7 @@ class GcsServer:
         self.commands_denied = 0
         self.last_error = ""
         self._last_cmd: tuple | None = None  # (key, time, ack message)
+        self._pending: dict[tuple, tuple] = {}  # key -> (source, command, PendingResult): ACKs withheld
         self._after: list = []  # messages to send after this step's ACKs (REQUEST_MESSAGE answers)
         self._tel: VehicleTelemetry | None = None
         self._prev_reached = -1
@@ -194,6 +199,10 @@ class GcsServer:
             incoming = incoming[:max(room, 0)]
         self._backlog.extend(incoming)
         self._tel = None
+        for key, (src, cmd, pending) in list(self._pending.items()):
+            if pending.result is not None:
+                del self._pending[key]
+                self._ack(key, src, cmd, pending.result, now)
         for _ in range(min(len(self._backlog), self.options.max_messages_per_step)):
             msg = self._backlog.popleft()
             try:
@@ -303,6 +312,8 @@ class GcsServer:
         src = (msg.get_srcSystem(), msg.get_srcComponent())
         key = (src, msg.command, frame, tuple(p))
         last = self._last_cmd
+        if key in self._pending:  # a copy of a command still being worked on: its ACK will answer this one too
+            return
         if confirmation > 0 and last is not None and last[0] == key and now - last[1] <= self.options.command_dedup_s:
             self.ep.send(last[2])  # our ACK was lost: repeat it, do not run the command twice
             return
@@ -311,8 +322,17 @@ class GcsServer:
         except Exception as e:  # the vehicle raised: report, keep going
             res = CommandResult(MAV.MAV_RESULT_FAILED, f"command {msg.command} failed: {type(e).__name__}: {e}")
         self.commands_handled += 1
+        if res.pending is not None:
+            if len(self._pending) < MAX_PENDING_COMMANDS:
+                self._pending[key] = (src, msg.command, res.pending)
+                return
+            res = CommandResult(MAV.MAV_RESULT_TEMPORARILY_REJECTED, "too many commands in progress")
+        self._ack(key, src, msg.command, res, now)
+
+    def _ack(self, key: tuple, src: tuple[int, int], command: int, res: CommandResult, now: float) -> None:
+        """Send the COMMAND_ACK of a command's (final) result; remember it for retransmissions."""
         self.commands_denied += not res.ok
-        ack = self.mav.command_ack_encode(msg.command, res.result, 0, 0, src[0], src[1])
+        ack = self.mav.command_ack_encode(command, res.result, 0, 0, src[0], src[1])
         self.ep.send(ack)
         self._last_cmd = (key, now, ack)
         if res.text and not res.ok:

@@ -2,7 +2,10 @@
 
 The server (bridge/gcs_server.py) calls these methods from its ``step`` on the app's loop thread; each must
 return at once (start the action, do not wait for it to finish) with a CommandResult, which becomes the
-COMMAND_ACK. Long actions (take-off, landing, missions) then show up in the telemetry.
+COMMAND_ACK. Long actions (take-off, landing, missions) then show up in the telemetry. A command whose answer
+takes work that must not stall the loop (a flight plan) returns a CommandResult with a ``pending``
+PendingResult: the server withholds the COMMAND_ACK until the vehicle sets its ``result`` (not an ACK with
+MAV_RESULT_IN_PROGRESS first: MAVSDK's Action plugin takes that for the final answer).
 
 The phonepilot experiment command (not in MAVLink's common set; MAV_CMD_USER_1 = 31010, in the user range):
   param1 = experiment index (0 step, 1 figure8, 2 ces); param2 = maximum speed [m/s] (figure8's 0.5, 0.9, 1.8,
@@ -75,12 +78,22 @@ class VehicleTelemetry:
     battery_remaining: int = -1
 
 
+class PendingResult:
+    """The final result of a command still being worked on: ``result`` is None until the vehicle (on the loop
+    thread) sets it to a CommandResult."""
+
+    def __init__(self) -> None:
+        self.result: CommandResult | None = None
+
+
 @dataclass(frozen=True)
 class CommandResult:
-    """result: MAV_RESULT_*; text: why (sent as STATUSTEXT when the command is not accepted)."""
+    """result: MAV_RESULT_*; text: why (sent as STATUSTEXT when the command is not accepted); pending: the final
+    result to come (result is then MAV_RESULT_IN_PROGRESS and no ACK is sent yet)."""
 
     result: int = MAV.MAV_RESULT_ACCEPTED
     text: str = ""
+    pending: PendingResult | None = field(default=None, compare=False)
 
     @property
     def ok(self) -> bool:

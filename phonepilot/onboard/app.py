@@ -2,8 +2,9 @@
 estimates (the VIO backend in its own process, phonepilot/onboard/backend.py), propagates (the preintegration
 front, estimator/front.py, at every IMU sample), controls (the SE(3) position loop, phonepilot/phone.py Phone:
 SET_ATTITUDE_TARGET at 200 Hz and ATT_POS_MOCAP at 50 Hz to the autopilot over UDP), plans (minimum-snap
-missions, phonepilot/onboard/plans.py) and serves ground stations (bridge/gcs_server.py on UDP, default
-127.0.0.1:14550) as the vehicle of phonepilot/onboard/vehicle.py.
+missions, phonepilot/onboard/plans.py, on a thread of its own: phonepilot/onboard/planner_thread.py) and serves
+ground stations (bridge/gcs_server.py on UDP, default 127.0.0.1:14550) as the vehicle of
+phonepilot/onboard/vehicle.py.
 
 Loop (main thread): wait up to 10 ms for sensor data; IMU samples go to the front and, batched, to the backend;
 camera records to the backend (after the first take-off; at most ``max_frames_in_flight`` unprocessed); the
@@ -55,6 +56,7 @@ from estimator.types import ImuSample, NavEstimate
 from phonepilot.experiments import GROUND_Z
 from phonepilot.failsafe import FailsafeOptions
 from phonepilot.onboard.backend import BackendConfig, BackendError, VioBackend
+from phonepilot.onboard.planner_thread import ThreadPlanner
 from phonepilot.onboard.vehicle import OnboardVehicle
 from phonepilot.phone import Phone, StateEstimate
 from sim.sensor_link import ClockRecord, FeatureRecord, ImageRecord, ImuRecord, SensorClient
@@ -272,7 +274,7 @@ class OnboardApp:
         table.on_change("PP_ESTIMATOR", self._on_estimator, guard=self._estimator_guard)
         self.params = table
         self.vehicle = OnboardVehicle(table, fence_lo, fence_hi, self.pad_p, o.yaw0,
-                                      on_takeoff=self._on_takeoff)
+                                      on_takeoff=self._on_takeoff, planner=ThreadPlanner())
         self.vehicle.autopilot_ok = False  # until the autopilot is heard
         self.wall_autopilot_rx = -math.inf
         self.ap_transport = UdpTransport(peer=(o.autopilot_host, o.autopilot_port), peer_only=o.autopilot_peer_only)
@@ -551,6 +553,9 @@ class OnboardApp:
         for t in self._retired:
             t.join(10.0)
         self._retired = []
+        vehicle = getattr(self, "vehicle", None)
+        if vehicle is not None:
+            vehicle.planner.close()
         for name in ("backend", "sensors", "gcs_transport", "ap_transport", "tlog"):
             obj = getattr(self, name, None)
             if obj is not None:

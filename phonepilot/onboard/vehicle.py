@@ -12,13 +12,23 @@ has come from the autopilot for a while: the link is down, or the two ends hold 
 
 All methods run on the app's loop thread and return at once. Times are the sim clock of the phone IMU [s].
 
-Floods: a new flight plan (take-off, mission, experiment) is computed on the loop thread (up to ~0.2 s for an
-experiment), so one is made at most every PLAN_INTERVAL_S; a request sooner is denied ("busy", counted in
-``busy_refusals``). Landing is never refused for this, and a LAND while landing keeps the landing under way.
+Flight plans (take-off, mission, experiment) are computed by the ``planner`` (phonepilot/onboard/planner_thread.py):
+the app's ThreadPlanner works off the loop (an experiment takes 0.1-0.3 s), so the command's answer is pending
+(bridge/vehicle_api.py PendingResult; the server sends the ACK when it comes) while the vehicle flies on as it
+was. The plan starts from the setpoint when the command came (a hover: the only state a new plan starts from)
+and is put in place at the first ``update`` after it is done, timed from then. Its answer is ACCEPTED then, DENIED
+if it cannot be flown (PlanError), FAILED if something replaced the plan meanwhile (a landing, a failsafe, a
+disarm) or if planning took over PLAN_TIMEOUT_S. The default InlinePlanner plans at once (the answer is final).
+
+Floods: one new flight plan at most every PLAN_INTERVAL_S and one at a time; a request sooner is denied ("busy",
+counted in ``busy_refusals``). Landing is never refused for this, and a LAND while landing keeps the landing
+under way.
 """
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, replace
+from concurrent.futures import Future
 from typing import Callable, Sequence
 
 import numpy as np
@@ -27,14 +37,15 @@ from bridge.codec import MAV
 from bridge.mission import BoxGeofence, GeoHome, Waypoint, WaypointCheck
 from bridge.modes import AUTO_LAND, AUTO_LOITER, AUTO_MISSION, AUTO_TAKEOFF, OFFBOARD, POSCTL, FlightMode
 from bridge.params import ParamTable
-from bridge.vehicle_api import (ACCEPTED, CommandResult, StatusQueue, VehicleHealth, VehicleTelemetry,
-                                denied)
+from bridge.vehicle_api import (ACCEPTED, CommandResult, PendingResult, StatusQueue, VehicleHealth,
+                                VehicleTelemetry, denied)
 from control import so3
 from control.minsnap import Limits
 from control.planner import MissionOptions
 from phonepilot.experiments import GROUND_Z
 from phonepilot.failsafe import FailsafeOptions, hold_and_land
 from phonepilot.onboard import plans
+from phonepilot.onboard.planner_thread import InlinePlanner, Planner
 from phonepilot.onboard.plans import Plan, PlanError
 from phonepilot.phone import StateEstimate
 
@@ -45,16 +56,43 @@ TAKEOFF_GROUND_S = 0.1
 """Motors off this long after a take-off command: the estimator's static start ends there [s]."""
 PLAN_INTERVAL_S = 1.0
 """At most one new flight plan (take-off, mission, experiment) this often [s] (see Floods)."""
+PLAN_TIMEOUT_S = 5.0
+"""A flight plan not done this long after its command is given up: the command FAILED [s]."""
+
+
+REPLAN_M = 0.01
+"""A plan from the air whose start the setpoint has left by more than this while it was computed is computed
+again from the setpoint then [m] (a command during a climb or a mission; a hover does not move)."""
+
+
+@dataclass
+class _PlanJob:
+    """A flight plan being computed by ``make(t, p_w, yaw)`` from ``p_start``: ``install(plan)`` puts it in place
+    (on the loop thread) and answers; ``from_air``: it starts from the setpoint (else from the pad)."""
+
+    what: str
+    make: Callable[[float, np.ndarray, float], Plan]
+    install: Callable[[Plan], CommandResult]
+    from_air: bool
+    p_start: np.ndarray
+    generation: int
+    t_submit: float
+    pending: PendingResult
+    future: Future | None = None
 
 
 class OnboardVehicle:
     """params: the server's ParamTable (MIS_TAKEOFF_ALT, MPC_XY_CRUISE, MPC_LAND_SPEED, COM_DISARM_LAND read
     live); fence_lo / fence_hi (3,) the room's flight box NED [m]; pad_p_w (3,), pad_yaw: where the vehicle
-    stands; on_takeoff(t): called with the motors' start time of a take-off (the estimator's static start)."""
+    stands; on_takeoff(t): called with the motors' start time of a take-off (the estimator's static start);
+    planner: where flight plans are computed (default InlinePlanner: at once; the app's: a ThreadPlanner)."""
 
     def __init__(self, params: ParamTable, fence_lo, fence_hi, pad_p_w, pad_yaw: float,
                  on_takeoff: Callable[[float], None] | None = None, home: GeoHome = GeoHome(),
-                 status: StatusQueue | None = None):
+                 status: StatusQueue | None = None, planner: Planner | None = None):
+        self.planner: Planner = planner if planner is not None else InlinePlanner()
+        self._job: _PlanJob | None = None
+        self._generation = 0  # counts plans put in place: a job planned against an older one is stale
         self.home = home
         self.params = params
         self.fence_lo, self.fence_hi = np.asarray(fence_lo, float), np.asarray(fence_hi, float)
@@ -96,6 +134,7 @@ class OnboardVehicle:
 
     def _set_plan(self, plan: Plan, mode: FlightMode, landed: int | None = None) -> None:
         self.plan = plan
+        self._generation += 1
         self.mode = mode
         if landed is not None:
             self.landed = landed
@@ -121,6 +160,9 @@ class OnboardVehicle:
 
     def _plan_slot(self) -> CommandResult | None:
         """None if a new flight plan may be computed now (and takes the slot), else the denial."""
+        if self._job is not None:
+            self.busy_refusals += 1
+            return denied(f"busy: planning the {self._job.what} ({self.t - self._job.t_submit:.2f} s so far)")
         wait = self._t_plan + PLAN_INTERVAL_S - self.t
         if wait > 0.0:
             self.busy_refusals += 1
@@ -128,6 +170,47 @@ class OnboardVehicle:
                           f"{PLAN_INTERVAL_S:g} s)")
         self._t_plan = self.t
         return None
+
+    def _plan(self, what: str, make: Callable[[float, np.ndarray, float], Plan],
+              install: Callable[[Plan], CommandResult]) -> CommandResult:
+        """Compute a flight plan ``make(t, p_w, yaw)`` on the planner, from the setpoint in the air, from the
+        estimate on the pad; the command's result now, or pending."""
+        from_air = self._airborne()
+        p, yaw = self._setpoint() if from_air else (np.array(self.est.p_w, float), self._yaw())
+        job = _PlanJob(what, make, install, from_air, p, self._generation, self.t, PendingResult())
+        self._submit(job, p, yaw)
+        res = self._finish(job) if job.future.done() else None
+        if res is not None:
+            return res
+        self._job = job
+        return CommandResult(MAV.MAV_RESULT_IN_PROGRESS, "", pending=job.pending)
+
+    def _submit(self, job: _PlanJob, p: np.ndarray, yaw: float) -> None:
+        t, job.p_start = self.t, p
+        job.future = self.planner.submit(lambda: job.make(t, p, yaw))
+
+    def _finish(self, job: _PlanJob, timed_out: bool = False) -> CommandResult | None:
+        """Put a computed plan in place if nothing replaced the plan it started from; the command's result, or
+        None if it is being computed again (the setpoint moved on meanwhile)."""
+        if timed_out:
+            res = CommandResult(MAV.MAV_RESULT_FAILED, f"{job.what}: no plan after {PLAN_TIMEOUT_S:g} s")
+        elif job.generation != self._generation or self.failsafe_reason or not self.armed:
+            res = CommandResult(MAV.MAV_RESULT_FAILED, f"{job.what}: superseded while planning ({self.mode.name})")
+        else:
+            try:
+                plan = job.future.result()
+            except PlanError as e:
+                res = denied(str(e)[:200])
+            except Exception as e:  # a bug in planning must not stop the loop
+                res = CommandResult(MAV.MAV_RESULT_FAILED, f"{job.what}: {type(e).__name__}: {e}"[:200])
+            else:
+                p, yaw = self._setpoint()
+                if job.from_air and float(np.linalg.norm(p - job.p_start)) > REPLAN_M:
+                    self._submit(job, p, yaw)
+                    return None
+                res = job.install(plan)
+        job.pending.result = res
+        return res
 
     def _limits(self) -> Limits:
         return Limits(float(self.params.get("MPC_XY_CRUISE")), 2.0, math.radians(20.0))
@@ -197,23 +280,24 @@ class OnboardVehicle:
         busy = self._plan_slot()
         if busy is not None:
             return busy
+        lo, hi = self.fence_lo, self.fence_hi
         if self._airborne():  # in the air: climb or descend to the altitude, then hold
-            p, yaw = self._setpoint()
-            wp = Waypoint(0, MAV.MAV_CMD_NAV_WAYPOINT, np.array([p[0], p[1], -altitude_m]))
-            try:
-                plan = plans.waypoints(self.t, p, yaw, [wp], Limits(0.5, 1.5, math.radians(15.0)),
-                                       self.fence_lo, self.fence_hi, False, altitude_m)
-            except PlanError as e:
-                return denied(str(e)[:200])
-            self._set_plan(plan, AUTO_TAKEOFF)
+            climb = Limits(0.5, 1.5, math.radians(15.0))
+
+            def make_climb(t: float, p: np.ndarray, yaw: float) -> Plan:
+                wp = Waypoint(0, MAV.MAV_CMD_NAV_WAYPOINT, np.array([p[0], p[1], -altitude_m]))
+                return plans.waypoints(t, p, yaw, [wp], climb, lo, hi, False, altitude_m)
+
+            def install_climb(plan: Plan) -> CommandResult:
+                self._set_plan(replace(plan, t0=self.t), AUTO_TAKEOFF)
+                return ACCEPTED
+            return self._plan("take-off", make_climb, install_climb)
+
+        def install(plan: Plan) -> CommandResult:
+            self._set_plan(replace(plan, t0=self._start_motors()), AUTO_TAKEOFF, MAV.MAV_LANDED_STATE_TAKEOFF)
             return ACCEPTED
-        try:
-            plan = plans.takeoff(self.t + TAKEOFF_GROUND_S, self.est.p_w, self._yaw(), altitude_m)
-        except PlanError as e:
-            return denied(str(e)[:200])
-        self._start_motors()
-        self._set_plan(plan, AUTO_TAKEOFF, MAV.MAV_LANDED_STATE_TAKEOFF)
-        return ACCEPTED
+        return self._plan("take-off", lambda t, p, yaw: plans.takeoff(t + TAKEOFF_GROUND_S, p, yaw, altitude_m),
+                          install)
 
     def land(self) -> CommandResult:
         if not self._airborne() or (self.mode == AUTO_LAND and self.landed == MAV.MAV_LANDED_STATE_LANDING):
@@ -247,36 +331,34 @@ class OnboardVehicle:
         if busy is not None:
             return busy
         on_ground = not self._airborne()
-        p, yaw = (self.est.p_w, self._yaw()) if on_ground else self._setpoint()
-        t0 = self.t + (TAKEOFF_GROUND_S if on_ground else 0.0)
-        try:
-            plan = plans.experiment(t0, p, yaw, int(experiment), speed, self.fence_lo, self.fence_hi, on_ground)
-        except PlanError as e:
-            return denied(str(e)[:200])
-        if on_ground:
-            self._start_motors()
-        self._set_plan(plan, AUTO_MISSION, MAV.MAV_LANDED_STATE_TAKEOFF if on_ground else None)
-        self.status.push(f"experiment {plans.EXPERIMENT_NAMES[int(experiment)]} at {speed:g} m/s, "
-                         f"{plan.mission.duration:.0f} s")
-        return ACCEPTED
+        dt = TAKEOFF_GROUND_S if on_ground else 0.0
+        lo, hi, index = self.fence_lo, self.fence_hi, int(experiment)
+
+        def install(plan: Plan) -> CommandResult:
+            self._set_plan(replace(plan, t0=self._start_motors() if on_ground else self.t), AUTO_MISSION,
+                           MAV.MAV_LANDED_STATE_TAKEOFF if on_ground else None)
+            self.status.push(f"experiment {plans.EXPERIMENT_NAMES[index]} at {speed:g} m/s, "
+                             f"{plan.mission.duration:.0f} s")
+            return ACCEPTED
+        return self._plan("experiment", lambda t, p, yaw: plans.experiment(t + dt, p, yaw, index, speed, lo, hi,
+                                                                          on_ground), install)
 
     def start_mission(self, waypoints: Sequence[Waypoint]) -> CommandResult:
         bad = self._can_fly() or self._plan_slot()
         if bad is not None:
             return bad
         on_ground = not self._airborne()
-        p, yaw = (self.est.p_w, self._yaw()) if on_ground else self._setpoint()
-        t0 = self.t + (TAKEOFF_GROUND_S if on_ground else 0.0)
-        try:
-            plan = plans.waypoints(t0, p, yaw, waypoints, self._limits(), self.fence_lo, self.fence_hi, on_ground,
-                                   float(self.params.get("MIS_TAKEOFF_ALT")), self._land_speed())
-        except PlanError as e:
-            return denied(str(e)[:200])
-        if on_ground:
-            self._start_motors()
-        self._set_plan(plan, AUTO_MISSION, MAV.MAV_LANDED_STATE_TAKEOFF if on_ground else None)
-        self.mission_current = waypoints[0].seq if waypoints else -1
-        return ACCEPTED
+        dt = TAKEOFF_GROUND_S if on_ground else 0.0
+        wps, limits, lo, hi = list(waypoints), self._limits(), self.fence_lo, self.fence_hi
+        alt, land_speed = float(self.params.get("MIS_TAKEOFF_ALT")), self._land_speed()
+
+        def install(plan: Plan) -> CommandResult:
+            self._set_plan(replace(plan, t0=self._start_motors() if on_ground else self.t), AUTO_MISSION,
+                           MAV.MAV_LANDED_STATE_TAKEOFF if on_ground else None)
+            self.mission_current = wps[0].seq if wps else -1
+            return ACCEPTED
+        return self._plan("mission", lambda t, p, yaw: plans.waypoints(t + dt, p, yaw, wps, limits, lo, hi, on_ground,
+                                                                      alt, land_speed), install)
 
     def validate_waypoint(self, wp: Waypoint, previous: Waypoint | None) -> WaypointCheck:
         return self.fence(wp, previous)
@@ -298,6 +380,10 @@ class OnboardVehicle:
         """One control step at t [s] with the estimate: mode changes the plan's progress implies. Returns the
         plan the position loop flies now."""
         self.t, self.est, self.omega_b = t, est, np.asarray(omega_b, float)
+        job = self._job
+        if job is not None and (job.future.done() or t - job.t_submit > PLAN_TIMEOUT_S):
+            if self._finish(job, timed_out=not job.future.done()) is not None:
+                self._job = None
         plan = self.plan
         phase = plan.phase_at(t)
         if plan.reached:
