@@ -99,6 +99,8 @@ class Smoother:
     (:meth:`image_flow`); the window is ``window_s`` seconds or ``window_keyframes`` keyframes.
 
     ``health`` (read it after each frame): tracks_used (landmark observations in the last keyframe),
+    tracks_failed (the last keyframe's tracks refused: gated now or before, or failing the triangulation's
+    reprojection test; the others unused wait for parallax),
     landmarks_alive (landmarks in the smoother observed within the window), resets (guarded-update restarts),
     last_update_ms (wall time of the last keyframe update, covariance included), keyframes, imu_extrapolated
     (frames that ran ahead of the IMU, last sample held), covariance_failures, gated (observations the innovation
@@ -172,7 +174,7 @@ class Smoother:
         self._n_frames = 0
         self.t_frame = -math.inf
         self.recorded: Recording | None = Recording() if o.record_graph else None
-        self.health = {"tracks_used": 0, "landmarks_alive": 0, "resets": 0, "last_update_ms": 0.0,
+        self.health = {"tracks_used": 0, "tracks_failed": 0, "landmarks_alive": 0, "resets": 0, "last_update_ms": 0.0,
                        "keyframes": 0, "imu_extrapolated": 0, "covariance_failures": 0, "gated": 0,
                        "map_points": 0, "reidentified": 0, "reidentified_total": 0,
                        "map_searched": 0, "map_found": 0, "persistent": 0, "last_error": ""}
@@ -421,7 +423,7 @@ class Smoother:
         against the map, triangulation of ready tracks. Returns the number of tracks that got a factor."""
         o = self.options
         tracks = {}
-        used = 0
+        used = failed = 0
         cams = {}  # keyframe -> (R_wc, p_wc)
 
         def cam(k):
@@ -465,11 +467,13 @@ class Smoother:
             if desc is not None and tr.descriptor is None:
                 tr.descriptor = desc[row]
             if tr.rejected:
+                failed += 1
                 continue
             gate_j = gate_map if is_search_id(j) or j in self._searched_persistent else gate
             if tr.in_graph and j in self._lm_p and reprojection_error(self._lm_p[j], *cam(i), m) > gate_j:
                 tr.rejected = True
                 self.health["gated"] += 1
+                failed += 1
                 continue
             tr.obs = [(k, q) for k, q in tr.obs if k in self._kf_t]
             tr.obs.append((i, m))
@@ -510,6 +514,7 @@ class Smoother:
             if not reprojection_ok(p_w, Rs, ps, ms, o.max_reprojection_sigmas * o.pixel_sigma, o.min_depth,
                                    o.max_depth):
                 tr.obs = tr.obs[1:]  # drop the oldest; it may be the bad one
+                failed += 1
                 continue
             vals.insert(L(j), p_w)
             self._lm_p[j] = p_w
@@ -523,6 +528,7 @@ class Smoother:
             used += 1
         # tracks that ended: their landmarks stay until marginalised by the lag
         self._tracks = tracks
+        self.health["tracks_failed"] = failed
         return used
 
     def _observed(self, j: int, k: int, cam) -> None:

@@ -343,7 +343,7 @@ class SmootherStateSource(VioStateSource):
             # "seeing" counts the frame's tracks until the smoother first uses landmarks (on the pad and in the
             # vertical take-off nothing has the parallax to become one), then the landmarks it used
             self.monitor.on_keyframe(est.t, len(ff), h["resets"], est.cov, h.get("last_error", ""),
-                                     landmarks_used=h["tracks_used"])
+                                     landmarks_used=h["tracks_used"], landmarks_failed=h.get("tracks_failed"))
             self.front.set_anchor(est)
 
 

@@ -13,19 +13,23 @@ drives; every action is logged with its time and cause (``actions``) and ends up
   flying** on the last good sample in its place ("reject_imu"), at most ``imu_max_held`` [10] in a row.
 - A landmark observation far from its prediction: **keep flying** without it (the smoother's own innovation
   gate, counted in its health).
-- No keyframe that sees ``min_tracks`` tracks (a blackout, lost frames, a feature-poor view), or only rejected
+- No keyframe that sees ``min_tracks`` tracks (a blackout, lost frames, a feature-poor view), or only unused
   views (``rejected_view_tracks`` [20] tracks or more of which the estimator uses fewer than ``min_tracks``,
   once it has used landmarks: on the pad and in the vertical take-off nothing has the parallax), for
   ``hold_after_s`` [0.5 s]: **hold on the IMU** ("hold_imu"): the mission goes on, flown on the
-  IMU-propagated estimate; "resume" when a keyframe sees and uses them again.
+  IMU-propagated estimate; "resume" when a keyframe sees and uses them again. An unused view is *rejected*
+  when the estimator refused ``min_tracks`` or more of its tracks (gated, or failing triangulation: the state
+  disagrees with what the camera sees); else its tracks wait for parallax (new tracks in a hover, after a quick
+  turn lost the old ones).
 - The smoother's update fails (GTSAM: an indeterminate system): **re-initialise**: it restarts from the IMU
   prediction of its last good state (its guarded reset). No phone IMU sample for over ``restart_gap_s``
   [0.1 s] (more than the 200 Hz front can integrate): **re-initialise** the 200 Hz filter when the samples
   return, from the last estimate carried at constant velocity (the controller coasted on it meanwhile; the
   backend bridges the gap and keeps its landmarks).
 - ``max_resets`` [3] re-initialisations within ``reset_window_s`` [10 s]: **land**.
-- No seeing keyframe for ``max_blind_s`` [1.5 s], or rejected views for ``max_rejected_s`` [1.5 s] (the
-  innovation test on the camera: the state disagrees with what it sees): **land**.
+- No seeing keyframe for ``max_blind_s`` [1.5 s], rejected views for ``max_rejected_s`` [1.5 s] (the
+  innovation test on the camera: the state disagrees with what it sees), or unused views for ``max_unused_s``
+  [4 s]: **land**.
 - Position sigma (the covariance's largest axis) above ``max_position_sigma_m`` [0.3 m], an estimate that is
   not finite or faster than ``max_speed_mps`` [8 m/s]: divergence, **land**.
 - No phone IMU sample for ``max_imu_gap_s`` [0.5 s]: **land by the autopilot**: the phone stops sending
@@ -64,7 +68,12 @@ class FailsafeOptions:
     most 15 tracks (landmark camera, figure-8 at 0.5 and 0.9 m/s, other seeds and textures, noise x1.5); with
     frames stamped 50 ms off, 30-200."""
     max_rejected_s: float = 1.5
-    """Longest run of rejected views before the estimate counts as diverged [s] [1.5]."""
+    """Longest run of rejected views before the estimate counts as diverged [s] [1.5]. Rejected: unused, with
+    ``min_tracks`` or more tracks refused (frames stamped 50 ms off: 27-174 refused, landmark camera; a fault-free
+    rendered hover whose tracks were all new after a quick turn: 0 refused, 3 used of 37-47)."""
+    max_unused_s: float = 4.0
+    """Longest run of unused views (not rejected: their tracks wait for parallax) before the estimate counts as
+    lost [s] [4]."""
     max_position_sigma_m: float = 0.3
     """Largest position standard deviation (the covariance's largest axis) [m] [0.3]."""
     max_resets: int = 3
@@ -120,7 +129,8 @@ class DivergenceMonitor:
         """Every action taken, oldest first: {"t_s", "action" (hold_imu, resume, reinitialise, land), "cause"}."""
         self._t_now = -math.inf  # the last check's time
         self._used_once = False  # the backend has used min_tracks landmarks in a keyframe
-        self.t_used = float(t_start)  # last keyframe that was not a rejected view
+        self.t_used = float(t_start)  # last keyframe that was not an unused view
+        self.t_agreed = float(t_start)  # last keyframe that was not a rejected view
 
     def _act(self, t: float, action: str, cause: str) -> None:
         """Log an action at the time it is taken: t [s], or the last check's time if later (a keyframe's
@@ -147,16 +157,20 @@ class DivergenceMonitor:
             self._fail(t, f"estimator reset {len(self._resets)} times within {o.reset_window_s:g} s")
 
     def on_keyframe(self, t: float, tracks_used: int, resets: int, cov: np.ndarray | None,
-                    cause: str = "", landmarks_used: int | None = None) -> None:
+                    cause: str = "", landmarks_used: int | None = None, landmarks_failed: int | None = None) -> None:
         """tracks_used: the keyframe frame's feature tracks; landmarks_used: how many of them the backend used
-        (got a factor; None: not known, then the frame's tracks stand for them). cause: why the estimator last
-        reset (its health's last_error), for the log."""
+        (got a factor; None: not known, then the frame's tracks stand for them); landmarks_failed: how many it
+        refused (None: not known, then an unused view counts as rejected). cause: why the estimator last reset
+        (its health's last_error), for the log."""
         o = self.options
         used = tracks_used if landmarks_used is None else landmarks_used
         if used >= o.min_tracks:
             self._used_once = True  # on the pad and in the vertical take-off nothing has the parallax to be used
-        if used >= o.min_tracks or tracks_used < o.rejected_view_tracks or not self._used_once:
-            self.t_used = t  # not a rejected view
+        unused = self._used_once and used < o.min_tracks and tracks_used >= o.rejected_view_tracks
+        if not unused:
+            self.t_used = t
+        if not (unused and (landmarks_failed is None or landmarks_failed >= o.min_tracks)):
+            self.t_agreed = t  # not a rejected view
         if tracks_used >= o.min_tracks:
             self.t_seen = t
         if self.holding and self.reason is None and self._t_blind_since() == t:  # sees and uses them again
@@ -189,15 +203,21 @@ class DivergenceMonitor:
                 self._fail(t, f"estimated speed {float(np.linalg.norm(v_w)):.1f} m/s above {o.max_speed_mps:g} m/s")
             elif t - self.t_seen > o.max_blind_s:
                 self._fail(t, f"no keyframe with {o.min_tracks} or more feature tracks for {t - self.t_seen:.1f} s")
-            elif t - self.t_used > o.max_rejected_s:
+            elif t - self.t_agreed > o.max_rejected_s:
                 self._fail(t, f"the estimator used fewer than {o.min_tracks} of the {o.rejected_view_tracks} or more "
-                              f"feature tracks in its keyframes for {t - self.t_used:.1f} s")
+                              f"feature tracks in its keyframes, refusing {o.min_tracks} or more, for "
+                              f"{t - self.t_agreed:.1f} s")
+            elif t - self.t_used > o.max_unused_s:
+                self._fail(t, f"the estimator used fewer than {o.min_tracks} of the {o.rejected_view_tracks} or more "
+                              f"feature tracks in its keyframes for {t - self.t_used:.1f} s (waiting for parallax)")
             elif not self.holding and t - self._t_blind_since() > o.hold_after_s:
                 self.holding = True
-                what = "seeing" if self.t_seen <= self.t_used else "using"
-                self._act(t, "hold_imu", f"no keyframe {what} {o.min_tracks} or more feature tracks for "
-                                         f"{t - self._t_blind_since():.2f} s: flying on the IMU for at most "
-                                         f"{max(o.max_blind_s, o.max_rejected_s):g} s without one")
+                seeing = self.t_seen <= self.t_used
+                limit = f"{o.max_blind_s:g} s" if seeing else (f"{o.max_rejected_s:g} s (refused views) or "
+                                                                f"{o.max_unused_s:g} s")
+                self._act(t, "hold_imu", f"no keyframe {'seeing' if seeing else 'using'} {o.min_tracks} or more "
+                                         f"feature tracks for {t - self._t_blind_since():.2f} s: flying on the IMU "
+                                         f"for at most {limit} without one")
         return self.reason
 
 

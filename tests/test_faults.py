@@ -309,6 +309,32 @@ def test_a_view_the_estimator_rejects_holds_then_lands_it():
         assert few.check(0.2 + 0.2 * k + 0.01, p, v) is None
 
 
+@pytest.mark.parametrize("failed", [10, 0], ids=["refused", "waiting for parallax"])
+def test_an_unused_view_lands_soon_if_its_tracks_were_refused_later_if_they_wait_for_parallax(failed):
+    """Frames stamped off: the estimator refuses the tracks (gated, failed triangulation): land after 1.5 s. New
+    tracks in a hover after a quick turn lost the old ones: none refused, they wait for parallax: land only
+    after 4 s (in the campaign's rendered hover they were used again 3.3 s later)."""
+    m = DivergenceMonitor(0.0)
+    p = v = np.zeros(3)
+    m.on_keyframe(1.0, 40, 0, None, landmarks_used=30, landmarks_failed=0)
+    t = 1.0
+    while m.reason is None and t < 8.0:
+        t += 0.2
+        m.on_keyframe(t, 40, 0, None, landmarks_used=3, landmarks_failed=failed)
+        m.check(t + 0.01, p, v)
+    assert m.actions[0]["action"] == "hold_imu"
+    if failed:
+        assert "refusing 5 or more" in m.reason and 2.5 < m.actions[-1]["t_s"] < 2.8
+    else:
+        assert "waiting for parallax" in m.reason and 5.0 < m.actions[-1]["t_s"] < 5.3
+    m2 = DivergenceMonitor(0.0)  # used again in time: flies on
+    m2.on_keyframe(1.0, 40, 0, None, landmarks_used=30, landmarks_failed=0)
+    for k in range(1, 40):
+        m2.on_keyframe(1.0 + 0.1 * k, 40, 0, None, landmarks_used=3 if k < 30 else 40, landmarks_failed=failed)
+        m2.check(1.0 + 0.1 * k + 0.01, p, v)
+    assert (m2.reason is None) == (failed == 0)
+
+
 # ---------------------------------------------------------------------------------------------- options
 def test_the_new_options_default_to_the_old_behaviour_and_round_trip():
     c = FlightConfig()
