@@ -15,8 +15,9 @@ All methods run on the app's loop thread and return at once. Times are the sim c
 Flight plans (take-off, mission, experiment) are computed by the ``planner`` (phonepilot/onboard/planner_thread.py):
 the app's ThreadPlanner works off the loop (an experiment takes 0.1-0.3 s), so the command's answer is pending
 (bridge/vehicle_api.py PendingResult; the server sends the ACK when it comes) while the vehicle flies on as it
-was. The plan starts from the setpoint when the command came (a hover: the only state a new plan starts from)
-and is put in place at the first ``update`` after it is done, timed from then. Its answer is ACCEPTED then, DENIED
+was. The plan starts from the setpoint (a new plan starts at rest: a hover) and is put in place at the first
+``update`` after it is done, timed from then; if the setpoint moved on more than REPLAN_M meanwhile (a command
+during a climb), it is computed again from there. Its answer is ACCEPTED then, DENIED
 if it cannot be flown (PlanError), FAILED if something replaced the plan meanwhile (a landing, a failsafe, a
 disarm) or if planning took over PLAN_TIMEOUT_S. The default InlinePlanner plans at once (the answer is final).
 
@@ -27,8 +28,8 @@ under way.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
 from concurrent.futures import Future
+from dataclasses import dataclass, replace
 from typing import Callable, Sequence
 
 import numpy as np
@@ -58,8 +59,6 @@ PLAN_INTERVAL_S = 1.0
 """At most one new flight plan (take-off, mission, experiment) this often [s] (see Floods)."""
 PLAN_TIMEOUT_S = 5.0
 """A flight plan not done this long after its command is given up: the command FAILED [s]."""
-
-
 REPLAN_M = 0.01
 """A plan from the air whose start the setpoint has left by more than this while it was computed is computed
 again from the setpoint then [m] (a command during a climb or a mission; a hover does not move)."""
