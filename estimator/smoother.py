@@ -537,13 +537,26 @@ class Smoother:
         meta["info"] += point_information(self._lm_p[j], *cam(k), self.options.pixel_sigma)
         meta["n"] += 1
 
+    def _new_track_rows(self, ids: np.ndarray) -> list[int]:
+        """Rows of the frame whose track is new to the smoother (no landmark, not rejected): the candidates for
+        re-identification."""
+        return [r for r, j in enumerate(ids.tolist()) if not is_search_id(j) and j not in self._lm_t
+                and not ((tr := self._tracks.get(j)) is not None and (tr.in_graph or tr.rejected))]
+
+    def _observation_cov(self, meta: dict) -> np.ndarray | None:
+        """A landmark's position covariance (3, 3) [m^2] from its observations alone, or None if it cannot be
+        kept: seen in fewer than ``map_min_keyframes`` keyframes, or with nothing to find it again by (neither
+        descriptor nor reference patch)."""
+        if meta["n"] < self.options.map_min_keyframes or (meta["desc"] is None and meta.get("ref") is None):
+            return None
+        return np.linalg.inv(meta["info"] + 1e-9 * np.eye(3))
+
     def _reidentify_persistent(self, ids: np.ndarray, xy: np.ndarray, desc, cam_i) -> tuple[np.ndarray, dict]:
         """The frame's ids (aliased tracks already as their landmark's id) with the new tracks re-identified
         with a free persistent landmark by appearance as its id; and {row: the new track's Track} for these."""
         if desc is None or not len(self._persist):
             return ids, {}
-        rows = [r for r, j in enumerate(ids.tolist()) if not is_search_id(j) and j not in self._lm_t
-                and not ((tr := self._tracks.get(j)) is not None and (tr.in_graph or tr.rejected))]
+        rows = self._new_track_rows(ids)
         if not rows:
             return ids, {}
         o = self.options
@@ -568,11 +581,8 @@ class Smoother:
         o = self.options
         for j in [j for j, tl in self._lm_t.items() if tl < s - self._lag and j not in self._persist]:
             meta = self._lm_meta.get(j)
-            if meta is None or meta["n"] < o.map_min_keyframes or meta["mid"] is not None or \
-                    (meta["desc"] is None and meta.get("ref") is None):
-                continue
-            cov = np.linalg.inv(meta["info"] + 1e-9 * np.eye(3))
-            if np.sqrt(np.max(np.linalg.eigvalsh(cov))) > o.map_max_sigma:
+            cov = None if meta is None or meta["mid"] is not None else self._observation_cov(meta)
+            if cov is None or np.sqrt(np.max(np.linalg.eigvalsh(cov))) > o.map_max_sigma:
                 continue
             self._persist.admit(j, self._lm_p[j], meta["desc"], self._lm_t[j], meta.get("ref"))
         for j in self._persist.last_seen:
@@ -582,8 +592,7 @@ class Smoother:
         """Rows of the frame whose (new) track is re-identified with a free map point -> map id."""
         if desc is None or not len(self.map) or not self.options.landmark_map:
             return {}
-        rows = [r for r, j in enumerate(ids.tolist()) if not is_search_id(j) and j not in self._lm_t
-                and not ((tr := self._tracks.get(j)) is not None and (tr.in_graph or tr.rejected))]
+        rows = self._new_track_rows(ids)
         if not rows:
             return {}
         o = self.options
@@ -646,9 +655,9 @@ class Smoother:
                 self.map.release(mid)
                 return
         else:
-            if meta["n"] < o.map_min_keyframes or (meta["desc"] is None and meta.get("ref") is None):
+            cov = self._observation_cov(meta)
+            if cov is None:
                 return
-            cov = np.linalg.inv(meta["info"] + 1e-9 * np.eye(3))
             e = self._last
             if e is not None and e.cov is not None:  # where the window's poses were, relative to the world
                 cov = cov + e.R_wb @ e.cov[3:6, 3:6] @ e.R_wb.T
