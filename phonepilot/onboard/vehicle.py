@@ -211,6 +211,15 @@ class OnboardVehicle:
         job.pending.result = res
         return res
 
+    def _put_in_place(self, plan: Plan, mode: FlightMode, from_ground: bool) -> CommandResult:
+        """A computed plan flown from now: from the pad after TAKEOFF_GROUND_S (the motors start then), else from
+        this step."""
+        if from_ground:
+            self._set_plan(replace(plan, t0=self._start_motors()), mode, MAV.MAV_LANDED_STATE_TAKEOFF)
+        else:
+            self._set_plan(replace(plan, t0=self.t), mode)
+        return ACCEPTED
+
     def _limits(self) -> Limits:
         return Limits(float(self.params.get("MPC_XY_CRUISE")), 2.0, math.radians(20.0))
 
@@ -287,16 +296,9 @@ class OnboardVehicle:
                 wp = Waypoint(0, MAV.MAV_CMD_NAV_WAYPOINT, np.array([p[0], p[1], -altitude_m]))
                 return plans.waypoints(t, p, yaw, [wp], climb, lo, hi, False, altitude_m)
 
-            def install_climb(plan: Plan) -> CommandResult:
-                self._set_plan(replace(plan, t0=self.t), AUTO_TAKEOFF)
-                return ACCEPTED
-            return self._plan("take-off", make_climb, install_climb)
-
-        def install(plan: Plan) -> CommandResult:
-            self._set_plan(replace(plan, t0=self._start_motors()), AUTO_TAKEOFF, MAV.MAV_LANDED_STATE_TAKEOFF)
-            return ACCEPTED
+            return self._plan("take-off", make_climb, lambda plan: self._put_in_place(plan, AUTO_TAKEOFF, False))
         return self._plan("take-off", lambda t, p, yaw: plans.takeoff(t + TAKEOFF_GROUND_S, p, yaw, altitude_m),
-                          install)
+                          lambda plan: self._put_in_place(plan, AUTO_TAKEOFF, True))
 
     def land(self) -> CommandResult:
         if not self._airborne() or (self.mode == AUTO_LAND and self.landed == MAV.MAV_LANDED_STATE_LANDING):
@@ -334,11 +336,9 @@ class OnboardVehicle:
         lo, hi, index = self.fence_lo, self.fence_hi, int(experiment)
 
         def install(plan: Plan) -> CommandResult:
-            self._set_plan(replace(plan, t0=self._start_motors() if on_ground else self.t), AUTO_MISSION,
-                           MAV.MAV_LANDED_STATE_TAKEOFF if on_ground else None)
             self.status.push(f"experiment {plans.EXPERIMENT_NAMES[index]} at {speed:g} m/s, "
                              f"{plan.mission.duration:.0f} s")
-            return ACCEPTED
+            return self._put_in_place(plan, AUTO_MISSION, on_ground)
         return self._plan("experiment", lambda t, p, yaw: plans.experiment(t + dt, p, yaw, index, speed, lo, hi,
                                                                           on_ground), install)
 
@@ -352,10 +352,9 @@ class OnboardVehicle:
         alt, land_speed = float(self.params.get("MIS_TAKEOFF_ALT")), self._land_speed()
 
         def install(plan: Plan) -> CommandResult:
-            self._set_plan(replace(plan, t0=self._start_motors() if on_ground else self.t), AUTO_MISSION,
-                           MAV.MAV_LANDED_STATE_TAKEOFF if on_ground else None)
-            self.mission_current = wps[0].seq if wps else -1
-            return ACCEPTED
+            res = self._put_in_place(plan, AUTO_MISSION, on_ground)
+            self.mission_current = wps[0].seq if wps else -1  # after _set_plan, which clears it
+            return res
         return self._plan("mission", lambda t, p, yaw: plans.waypoints(t + dt, p, yaw, wps, limits, lo, hi, on_ground,
                                                                       alt, land_speed), install)
 
