@@ -6,18 +6,28 @@ both results print side by side ("off", "on"), with the calibration estimates of
 DEG MM starts both runs from a T_bc off by DEG (about (1, 1, 1)/sqrt(3) in the body) and MM (along (1, -1, 1)/sqrt(3));
 --inject-time-offset S shifts every frame stamp by -S (t_imu = t_camera + S).
 
-Run: python benchmarks/bench_smoother.py [--keyframe-every K] [--extrinsic] [--time-offset]
+--repeat N runs each configuration N times (default 3) and reports the medians over the runs; --config NAME KWARGS
+(SmootherOptions fields, repeatable) adds configurations beside the default, run interleaved with it in the same
+process, with their ratios to the default ("configs"). BLAS runs single-threaded, as in a flight (phonepilot sets it).
+
+Run: python benchmarks/bench_smoother.py [--keyframe-every K] [--extrinsic] [--time-offset] [--repeat N]
+       [--config NAME 'relinearize_threshold=0.1']
 """
 from __future__ import annotations
 
-import argparse
-import json
-import sys
-import time
-from dataclasses import replace
-from pathlib import Path
+import os
 
-import numpy as np
+for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from dataclasses import replace  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -79,6 +89,19 @@ def run(data: dict, sm: Smoother) -> dict:
     return res
 
 
+def median_of_runs(runs: list[dict]) -> dict:
+    """One result of repeated runs of one configuration: the timings are the medians over the runs (each
+    run's keyframe median, p99, per-frame mean); accuracy and the rest come from the first run (the runs are
+    deterministic)."""
+    out = dict(runs[0])
+    out["backend_keyframe_ms"] = {q: float(np.median([r["backend_keyframe_ms"][q] for r in runs]))
+                                  for q in ("median", "p99")}
+    out["backend_ms_per_frame_mean"] = float(np.median([r["backend_ms_per_frame_mean"] for r in runs]))
+    out["cpu_s"] = float(np.median([r["cpu_s"] for r in runs]))
+    out["keyframe_median_ms_per_run"] = [round(r["backend_keyframe_ms"]["median"], 2) for r in runs]
+    return out
+
+
 def calibration_errors(T_true: np.ndarray, t_d_true: float, res: dict) -> dict:
     """Rotation [deg], translation [mm] and time offset [ms] errors of a run's calibration estimates."""
     c = res.get("calibration")
@@ -102,6 +125,9 @@ def main() -> None:
     ap.add_argument("--time-offset", action="store_true", help="also run with estimate_time_offset on")
     ap.add_argument("--wrong-extrinsic", type=float, nargs=2, default=(0.0, 0.0), metavar=("DEG", "MM"))
     ap.add_argument("--inject-time-offset", type=float, default=0.0, metavar="S")
+    ap.add_argument("--repeat", type=int, default=3, help="runs per configuration (timings: median over them)")
+    ap.add_argument("--config", nargs=2, action="append", metavar=("NAME", "KWARGS"),
+                    help="a SmootherOptions variant run beside the default, e.g. thr 'relinearize_threshold=0.1'")
     args = ap.parse_args()
     data = fly(False, 28.0, seed=args.seed, speed=args.speed)
     opts = replace(SmootherOptions(), keyframe_every=args.keyframe_every, window_s=args.window_s,
@@ -119,8 +145,23 @@ def main() -> None:
         head["on"].update(calibration_errors(T_true, args.inject_time_offset, head["on"]))
         print(json.dumps(head, indent=1))
         return
-    sm = SmartSmoother(opts) if args.smart else Smoother(opts)
-    print(json.dumps({**head, **run(data, sm)}, indent=1))
+    configs = {"default": opts}
+    for name, kw in args.config or []:
+        configs[name] = replace(opts, **eval(f"dict({kw})"))
+    runs: dict[str, list[dict]] = {n: [] for n in configs}
+    for _ in range(args.repeat):  # interleaved, so that a slow spell of the machine hits every configuration
+        for name, o in configs.items():
+            runs[name].append(run(data, SmartSmoother(o) if args.smart else Smoother(o)))
+    out = {n: median_of_runs(r) for n, r in runs.items()}
+    head["repeat"] = args.repeat
+    if len(configs) == 1:
+        print(json.dumps({**head, **out["default"]}, indent=1))
+        return
+    base = out["default"]["backend_keyframe_ms"]
+    for n, r in out.items():
+        r["keyframe_median_ratio_to_default"] = r["backend_keyframe_ms"]["median"] / base["median"]
+        r["keyframe_p99_ratio_to_default"] = r["backend_keyframe_ms"]["p99"] / base["p99"]
+    print(json.dumps({**head, "configs": out}, indent=1))
 
 
 if __name__ == "__main__":
