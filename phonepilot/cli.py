@@ -34,6 +34,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "simulator's one-time calibration, written to the run folder's imu_calibration.json), "
                         "none, or an imu_calibration.json file")
     f.add_argument("--no-motor-lag", action="store_true", help="ideal motors (no 30 ms lag)")
+    f.add_argument("--bias-sweep", type=float, metavar="DEG",
+                   help="turn on the spot by DEG and back after the take-off, so that the estimators tell the "
+                        "accelerometer bias from a tilt (default 40; 0: off, the paper's missions as they are)")
     f.add_argument("--faults", metavar="FILE.json|PRESET",
                    help="fault events: a JSON file holding a list of fault objects (sim/faults.py), or a preset: "
                         "a fault kind's name (its worst setting at 15 s) or none; replaces the config file's")
@@ -73,6 +76,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="landmarks (default: fast) or render (the rendered camera)")
     c.add_argument("--workers", type=int, help="flights at a time (default: the machine's cores; half of them with --camera render)")
     c.add_argument("--batch", action="store_true", help="also compute each smoother flight's batch reference")
+    c.add_argument("--bias-sweep", type=float, metavar="DEG",
+                   help="the missions' turn after the take-off (default 40 deg; 0: the paper's missions as they are)")
     c.add_argument("--out", type=Path, help="comparison folder (default runs/compare-<suite>); an existing "
                                             "one is resumed: finished flights are not flown again")
     c.add_argument("--quiet", action="store_true", help="no progress or summary")
@@ -123,6 +128,8 @@ def config_from_args(a: argparse.Namespace) -> FlightConfig:
                               ("camera", a.camera), ("seed", a.seed)) if v is not None}
     if a.no_motor_lag:
         over["motor_lag"] = False
+    if getattr(a, "bias_sweep", None) is not None:
+        over["bias_sweep_deg"] = a.bias_sweep
     if getattr(a, "faults", None) is not None:
         from phonepilot.config import faults_from_arg
         over["faults"] = faults_from_arg(a.faults)
@@ -164,7 +171,7 @@ def main(argv: list[str] | None = None) -> int:
                 raise ConfigError(f"--workers must be >= 1, got {args.workers}")
             out = args.out if args.out is not None else Path("runs") / f"compare-{args.suite}"
             run_compare(args.suite, parse_seeds(args.seeds), out, pipelines, args.camera, args.workers,
-                        args.batch, args.quiet)
+                        args.batch, args.quiet, args.bias_sweep)
             return 0
         if args.command == "campaign":
             from phonepilot.campaign import main_campaign

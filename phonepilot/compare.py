@@ -24,8 +24,10 @@ SUITES: dict[str, tuple[tuple[str, float | None], ...]] = {
 DEFAULT_PIPELINES = ("ekf", "smoother")
 
 
-def suite_jobs(suite: str, seeds: Sequence[int], pipelines: Sequence[str], camera: str) -> list[FlightJob]:
-    """One job per (experiment, speed, seed, pipeline) of the suite, seeds outermost."""
+def suite_jobs(suite: str, seeds: Sequence[int], pipelines: Sequence[str], camera: str,
+               bias_sweep_deg: float | None = None) -> list[FlightJob]:
+    """One job per (experiment, speed, seed, pipeline) of the suite, seeds outermost; bias_sweep_deg: the
+    missions' (None: FlightConfig's default)."""
     if suite not in SUITES:
         raise ConfigError(f"unknown suite {suite!r}; choose one of {', '.join(SUITES)}")
     for p in pipelines:
@@ -38,6 +40,8 @@ def suite_jobs(suite: str, seeds: Sequence[int], pipelines: Sequence[str], camer
         for experiment, speed in SUITES[suite]:
             for p in pipelines:
                 c = FlightConfig(experiment=experiment, estimator=p, camera=camera, seed=seed)
+                if bias_sweep_deg is not None:
+                    c = replace(c, bias_sweep_deg=bias_sweep_deg)
                 if speed is not None:
                     c = replace(c, speed=speed)
                 jobs.append(FlightJob.of(c))
@@ -67,16 +71,16 @@ def parse_seeds(text: str) -> list[int]:
 
 def run_compare(suite: str, seeds: Sequence[int], out: Path, pipelines: Sequence[str] = DEFAULT_PIPELINES,
                 camera: str = "landmarks", workers: int | None = None, batch: bool = False,
-                quiet: bool = False) -> dict:
+                quiet: bool = False, bias_sweep_deg: float | None = None) -> dict:
     """Fly what is not flown yet under ``out``, then write out/comparison.json and out/report.html."""
     from evaluation.comparison_report import write_comparison
-    jobs = suite_jobs(suite, seeds, pipelines, camera)
+    jobs = suite_jobs(suite, seeds, pipelines, camera, bias_sweep_deg)
     if workers is None:  # a rendered flight keeps two render processes busy beside its own
         cores = os.cpu_count() or 1
         workers = max(1, min(len(jobs), cores if camera == "landmarks" else cores // 2))
     out = Path(out)
     meta = {"suite": suite, "seeds": list(seeds), "camera": camera, "pipelines": list(pipelines),
-            "workers": workers, "batch": batch}
+            "workers": workers, "batch": batch, "bias_sweep_deg": jobs[0].config.bias_sweep_deg}
     if not quiet:
         sys.stderr.write(f"phonepilot compare: {len(jobs)} flights ({suite} suite, seeds {list(seeds)}, "
                          f"{camera} camera) in {workers} processes -> {out}\n")

@@ -15,6 +15,7 @@ MAX_SPEED = 3.0
 MAX_PAD_OFFSET = 1.0  # m, per axis
 MAX_NOISE_SCALE = 10.0
 MAX_WIND = 10.0  # m/s
+MAX_BIAS_SWEEP_DEG = 90.0
 AUTOPILOT_HZ = 500  # the simulated autopilot's loop rate; physics_hz must be a multiple of it
 # Keys a run's config.json records beside the options; they are not options and are ignored when the file is
 # read back (editing "vehicle" there changes nothing: the vehicle follows from the options).
@@ -70,6 +71,12 @@ class FlightConfig:
     wind_mps: float = 0.0
     """Steady horizontal wind [m/s] in [0, MAX_WIND], its direction drawn from the seed (generator "wind");
     wind_gust faults add to it. Force model: sim/vehicle.py Vehicle.set_wind."""
+    bias_sweep_deg: float = 40.0
+    """After the take-off, turn on the spot by this much [deg] in [0, MAX_BIAS_SWEEP_DEG] and back before the
+    experiment (0: off; phonepilot/experiments.py). At rest a horizontal accelerometer bias reads as a tilt and
+    the experiments barely tell them apart; the turn does, within about 2 s."""
+    bias_sweep_s: float = 4.0
+    """Duration of each leg of the turn [s] in [1, 20] (4 s for 40 deg: peak 22 deg/s)."""
 
     @property
     def room(self) -> str:
@@ -119,7 +126,7 @@ class FlightConfig:
         return self
 
     def _validate_issue6(self) -> None:
-        """faults, pad_offset, yaw0_deg, texture_seed, noise_scale, wind_mps."""
+        """faults, pad_offset, yaw0_deg, texture_seed, noise_scale, wind_mps, bias sweep."""
         from sim.faults import FaultError, parse_faults
         if not isinstance(self.faults, tuple):
             raise ConfigError(f"faults must be a list of fault objects, got {type(self.faults).__name__}")
@@ -143,6 +150,10 @@ class FlightConfig:
             raise ConfigError(f"noise_scale must be in [0, {MAX_NOISE_SCALE:g}], got {self.noise_scale!r}")
         if not number(self.wind_mps) or not 0.0 <= self.wind_mps <= MAX_WIND:
             raise ConfigError(f"wind_mps must be in [0, {MAX_WIND:g}] m/s, got {self.wind_mps!r}")
+        if not number(self.bias_sweep_deg) or not 0.0 <= self.bias_sweep_deg <= MAX_BIAS_SWEEP_DEG:
+            raise ConfigError(f"bias_sweep_deg must be in [0, {MAX_BIAS_SWEEP_DEG:g}] deg, got {self.bias_sweep_deg!r}")
+        if not number(self.bias_sweep_s) or not 1.0 <= self.bias_sweep_s <= 20.0:
+            raise ConfigError(f"bias_sweep_s must be in [1, 20] s, got {self.bias_sweep_s!r}")
 
     @property
     def room_seed(self) -> int:

@@ -5,6 +5,14 @@ A displaced or turned pad (``pad_offset``, ``yaw0_deg``) keeps the experiment's 
 waits on its pad for the usual time, climbs straight up to the usual altitude over the usual time, then moves
 (min-snap, within the take-off limits, turning to the mission's yaw at most 1 rad/s) to the experiment's hover
 point, a "hover" phase; everything after is the experiment as before, later by that move's duration.
+
+The bias sweep (``bias_sweep_deg``, ``bias_sweep_s``): right after the climb, at the hover point, the vehicle
+turns on the spot by that angle and back (two "hover" pieces) before the experiment, which starts that much later.
+Why: on the pad the estimators take roll and pitch from the accelerometer, so its horizontal bias (0.05 m/s^2 on
+the phone IMU) becomes a tilt error of up to 0.3 deg, and the experiments (small tilts, constant yaw) barely
+separate the two. Turned, the bias turns with the body and the tilt does not. Measured (rendered figure-8
+0.9 m/s, seed 0, truth-controlled, smoother replayed): the tilt error at the track's start 0.4 -> 0.1 deg,
+orientation RMS over the track 0.28 -> 0.14 deg; a 90 deg turn loses the camera's view (no tracks for 3 s).
 """
 from __future__ import annotations
 
@@ -37,6 +45,8 @@ def build_mission(config: FlightConfig):
             mission = trajectories.ces(options=options, max_speed=config.speed)
     except TrajectoryError as e:
         raise ConfigError(f"cannot plan the {config.experiment} mission at {config.speed} m/s: {e}") from None
+    if config.bias_sweep_deg > 0.0:
+        mission = with_bias_sweep(mission, math.radians(config.bias_sweep_deg), config.bias_sweep_s)
     if tuple(config.pad_offset) != (0.0, 0.0) or config.yaw0_deg != 0.0:
         mission = from_pad(mission, config, options)
     t0, t1 = mission.phase_window("track")
@@ -88,6 +98,28 @@ class YawTurn:
 
 def _wrap(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def with_bias_sweep(mission: Mission, angle: float, leg_s: float) -> Mission:
+    """The mission with a turn on the spot by ``angle`` [rad] and back (``leg_s`` [s] each) at the hover point
+    right after its take-off; the rest of the mission follows, later by 2 leg_s."""
+    pieces = mission.pieces
+    if [p[0] for p in pieces[:2]] != ["ground", "takeoff"] or pieces[2][0] == "takeoff":
+        raise ConfigError(f"mission {mission.name!r} does not start with one ground and one take-off piece")
+    if _PEAK_OVER_MEAN * abs(angle) / leg_s > MAX_YAW_RATE:
+        raise ConfigError(f"a bias sweep of {math.degrees(angle):g} deg in {leg_s:g} s turns faster than "
+                          f"{MAX_YAW_RATE:g} rad/s at its peak: give bias_sweep_s >= "
+                          f"{_PEAK_OVER_MEAN * abs(angle) / MAX_YAW_RATE:.1f}")
+    _, t_to, takeoff = pieces[1]
+    top = takeoff.sample(takeoff.duration)
+    y0 = float(top.yaw)
+    t = t_to + takeoff.duration
+    out = pieces[:2] + [("hover", t, YawTurn(top.p_w, y0, y0 + angle, leg_s)),
+                        ("hover", t + leg_s, YawTurn(top.p_w, y0 + angle, y0, leg_s))]
+    out += [(n, t0 + 2 * leg_s, p) for n, t0, p in pieces[2:]]
+    md = dict(mission.metadata)
+    md.update({"bias_sweep_deg": math.degrees(angle), "bias_sweep_s": 2 * leg_s})
+    return Mission(out, mission.name, md)
 
 
 def from_pad(mission: Mission, config: FlightConfig, options: MissionOptions) -> Mission:
