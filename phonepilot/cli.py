@@ -36,7 +36,7 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--no-motor-lag", action="store_true", help="ideal motors (no 30 ms lag)")
     f.add_argument("--bias-sweep", type=float, metavar="DEG",
                    help="turn on the spot by DEG and back after the take-off, so that the estimators tell the "
-                        "accelerometer bias from a tilt (default 40; 0: off, the paper's missions as they are)")
+                        "accelerometer bias from a tilt (default 0: off, the paper's missions as they are)")
     f.add_argument("--faults", metavar="FILE.json|PRESET",
                    help="fault events: a JSON file holding a list of fault objects (sim/faults.py), or a preset: "
                         "a fault kind's name (its worst setting at 15 s) or none; replaces the config file's")
@@ -77,7 +77,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--workers", type=int, help="flights at a time (default: the machine's cores; half of them with --camera render)")
     c.add_argument("--batch", action="store_true", help="also compute each smoother flight's batch reference")
     c.add_argument("--bias-sweep", type=float, metavar="DEG",
-                   help="the missions' turn after the take-off (default 40 deg; 0: the paper's missions as they are)")
+                   help="the missions' turn after the take-off [deg] (default 0: the paper's missions as they are)")
     c.add_argument("--out", type=Path, help="comparison folder (default runs/compare-<suite>); an existing "
                                             "one is resumed: finished flights are not flown again")
     c.add_argument("--quiet", action="store_true", help="no progress or summary")

@@ -71,12 +71,13 @@ class FlightConfig:
     wind_mps: float = 0.0
     """Steady horizontal wind [m/s] in [0, MAX_WIND], its direction drawn from the seed (generator "wind");
     wind_gust faults add to it. Force model: sim/vehicle.py Vehicle.set_wind."""
-    bias_sweep_deg: float = 40.0
+    bias_sweep_deg: float = 0.0
     """After the take-off, turn on the spot by this much [deg] in [0, MAX_BIAS_SWEEP_DEG] and back before the
-    experiment (0: off; phonepilot/experiments.py). At rest a horizontal accelerometer bias reads as a tilt and
-    the experiments barely tell them apart; the turn does, within about 2 s."""
+    experiment (0, the default: off, the paper's missions as they are; phonepilot/experiments.py). At rest a
+    horizontal accelerometer bias reads as a tilt; the turn tells them apart within about 2 s, but on the rendered
+    camera it costs more position accuracy than it gains (measured there)."""
     bias_sweep_s: float = 4.0
-    """Duration of each leg of the turn [s] in [1, 20] (4 s for 40 deg: peak 22 deg/s)."""
+    """Duration of each leg of the turn [s] in [1, 20] (4 s for 40 deg: peak 22 deg/s; at most 1 rad/s)."""
 
     @property
     def room(self) -> str:

@@ -6,13 +6,18 @@ waits on its pad for the usual time, climbs straight up to the usual altitude ov
 (min-snap, within the take-off limits, turning to the mission's yaw at most 1 rad/s) to the experiment's hover
 point, a "hover" phase; everything after is the experiment as before, later by that move's duration.
 
-The bias sweep (``bias_sweep_deg``, ``bias_sweep_s``): right after the climb, at the hover point, the vehicle
-turns on the spot by that angle and back (two "hover" pieces) before the experiment, which starts that much later.
-Why: on the pad the estimators take roll and pitch from the accelerometer, so its horizontal bias (0.05 m/s^2 on
-the phone IMU) becomes a tilt error of up to 0.3 deg, and the experiments (small tilts, constant yaw) barely
-separate the two. Turned, the bias turns with the body and the tilt does not. Measured (rendered figure-8
-0.9 m/s, seed 0, truth-controlled, smoother replayed): the tilt error at the track's start 0.4 -> 0.1 deg,
-orientation RMS over the track 0.28 -> 0.14 deg; a 90 deg turn loses the camera's view (no tracks for 3 s).
+The bias sweep (``bias_sweep_deg``, ``bias_sweep_s``; off by default): right after the climb, at the hover point,
+the vehicle turns on the spot by that angle and back (two "hover" pieces) before the experiment, which starts
+that much later. Why one would: on the pad the estimators take roll and pitch from the accelerometer, so its
+horizontal bias (0.05 m/s^2 on the phone IMU) becomes a tilt error of up to 0.3 deg (seed 0: 0.40 / 0.25 deg
+roll / pitch = -b_y / g, b_x / g), and the experiments (small tilts, constant yaw) barely separate the two on
+the rendered camera (the landmark camera's figure-8 does, by about 15 s). Turned, the bias turns with the body
+and the tilt does not. Measured, 40 deg and 4 s each way, rendered camera, smoother, seed 0: replayed on a
+truth-controlled figure-8 at 0.9 m/s the tilt error falls from 0.4 to 0.1 deg within 2 s and the orientation
+RMS over the track from 0.28 to 0.14 deg (ATE 18.7 -> 16.6 mm); but flown closed loop (``phonepilot compare
+--camera render --bias-sweep 40``) the position gets worse: step ATE 19.3 -> 31.1 mm (orientation 0.50 ->
+0.62 deg), figure-8 0.5 m/s 31.4 -> 36.4 mm (orientation 0.62 -> 0.43), ces 13.7 -> 72.5 mm (the turn on the
+sparse stage leaves an 8 cm offset in the map). A 90 deg turn loses every track (failsafe landing).
 """
 from __future__ import annotations
 

@@ -18,13 +18,15 @@ from sim.landmarks import LandmarkCameraOptions
 from sim.world import build_room
 
 
-def fly(ideal: bool, duration: float, seed: int = 0, speed: float = 0.9) -> dict:
-    """Fly the figure-8 in lockstep; return the 200 Hz log, the camera frames as FeatureFrames and the true
+def fly(ideal: bool, duration: float, seed: int = 0, speed: float = 0.9, bias_sweep_deg: float = 0.0) -> dict:
+    """Fly the figure-8 in lockstep (without the bias sweep unless given: the tests' windows are the paper
+    mission's times); return the 200 Hz log, the camera frames as FeatureFrames and the true
     association (landmark_of: track id -> index of the room's landmark; for tests only)."""
     model = CameraModel()
     cam_opts = LandmarkCameraOptions(noise_sigma_px=0.0) if ideal else LandmarkCameraOptions()
     obs = []
-    flight = LockstepFlight(build_mission(FlightConfig(experiment="figure8", speed=speed)), seed,
+    flight = LockstepFlight(build_mission(FlightConfig(experiment="figure8", speed=speed,
+                                                       bias_sweep_deg=bias_sweep_deg)), seed,
                             room_builder=lambda c, s: build_room(c, "grasp_lab", s),
                             camera_factory=lambda c, room, s: LandmarkSource(room, model, s, cam_opts),
                             phone_imu=ImuOptions.ideal() if ideal else ImuOptions(),
@@ -106,15 +108,15 @@ def render_sequence(room: str, poses, model: CameraModel = CameraModel(), seed: 
         pb.disconnect(cid)
 
 
-def fly_rendered(duration: float, seed: int = 0, speed: float = 0.9) -> dict:
-    """Fly the figure-8 on the truth with the rendered camera; return the 200 Hz log, the frames as
+def fly_rendered(duration: float, seed: int = 0, speed: float = 0.9, bias_sweep_deg: float = 0.0) -> dict:
+    """Fly the figure-8 on the truth with the rendered camera (without the bias sweep unless given); return the 200 Hz log, the frames as
     (t_capture [s], gray (H, W) uint8) and the take-off time [s]."""
     from phonepilot.export_dataset import FrameRecorder
     from phonepilot.seeds import sensor_rng
     from sim.camera_sources import RenderedSource
 
     model, rec = CameraModel(), FrameRecorder()
-    mission = build_mission(FlightConfig(experiment="figure8", speed=speed))
+    mission = build_mission(FlightConfig(experiment="figure8", speed=speed, bias_sweep_deg=bias_sweep_deg))
     flight = LockstepFlight(mission, seed, room_builder=lambda c, s: build_room(c, "grasp_lab", s),
                             camera_factory=lambda c, room, s: RenderedSource(
                                 "grasp_lab", s, model, int(sensor_rng(s, "camera").integers(2 ** 31))),
