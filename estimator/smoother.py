@@ -141,13 +141,8 @@ class Smoother:
         self._calib_sigma: tuple[np.ndarray | None, float | None] = (None, None)
         self._kf_motion: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # keyframe -> (omega_b, v_b) of its tie
         self._K = gtsam.Cal3_S2(1.0, 1.0, 0.0, 0.0, 0.0)
-        p = gtsam.PreintegrationCombinedParams.MakeSharedD(o.gravity)
-        p.setAccelerometerCovariance(np.eye(3) * o.accel_noise_density ** 2)
-        p.setGyroscopeCovariance(np.eye(3) * o.gyro_noise_density ** 2)
-        p.setIntegrationCovariance(np.eye(3) * o.integration_sigma ** 2)
-        p.setBiasAccCovariance(np.eye(3) * o.accel_bias_walk ** 2)
-        p.setBiasOmegaCovariance(np.eye(3) * o.gyro_bias_walk ** 2)
-        self._pim_params = p
+        self._pim_params = self._preintegration_params(1.0)
+        self._pim_params_gap = self._preintegration_params(o.imu_gap_noise_inflation)
         self._pix_noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(o.huber_k),
                                                          gtsam.noiseModel.Isotropic.Sigma(2, o.pixel_sigma))
         self._imu: deque[ImuSample] = deque()
@@ -172,12 +167,14 @@ class Smoother:
         self._i = -1  # newest keyframe index
         self._last: NavEstimate | None = None  # newest keyframe estimate (the last good state)
         self._n_frames = 0
+        self._imu_held_s = 0.0  # longest IMU sample hold in the preintegrations since the last keyframe [s]
         self.t_frame = -math.inf
         self.recorded: Recording | None = Recording() if o.record_graph else None
         self.health = {"tracks_used": 0, "tracks_failed": 0, "landmarks_alive": 0, "resets": 0, "last_update_ms": 0.0,
                        "keyframes": 0, "imu_extrapolated": 0, "covariance_failures": 0, "gated": 0,
                        "map_points": 0, "reidentified": 0, "reidentified_total": 0,
-                       "map_searched": 0, "map_found": 0, "persistent": 0, "last_error": ""}
+                       "map_searched": 0, "map_found": 0, "persistent": 0, "ungated_keyframes": 0,
+                       "last_error": ""}
         if self._calib:
             self.health["calibration"] = self.calibration().as_health()
 
@@ -305,6 +302,7 @@ class Smoother:
             return self._keyframe(frame.t, ids, xy, pim, desc)
         finally:
             self._frame_uv = self._frame_image = None
+            self._imu_held_s = 0.0
 
     def _stamp(self, t: float, i: int) -> float:
         """The smoother's timestamp of keyframe i at time t [s]: t, or i with the window by count."""
@@ -339,24 +337,42 @@ class Smoother:
         d = np.linalg.norm(m1[ok, :2] / m1[ok, 2:] - m0[ok], axis=1)
         return float(np.median(d))
 
+    def _preintegration_params(self, inflation: float) -> gtsam.PreintegrationCombinedParams:
+        """GTSAM's preintegration parameters of the options, the white noise densities times ``inflation``."""
+        o = self.options
+        p = gtsam.PreintegrationCombinedParams.MakeSharedD(o.gravity)
+        p.setAccelerometerCovariance(np.eye(3) * (inflation * o.accel_noise_density) ** 2)
+        p.setGyroscopeCovariance(np.eye(3) * (inflation * o.gyro_noise_density) ** 2)
+        p.setIntegrationCovariance(np.eye(3) * o.integration_sigma ** 2)
+        p.setBiasAccCovariance(np.eye(3) * o.accel_bias_walk ** 2)
+        p.setBiasOmegaCovariance(np.eye(3) * o.gyro_bias_walk ** 2)
+        return p
+
     def _preintegrate(self, t0: float, t1: float) -> gtsam.PreintegratedCombinedMeasurements:
-        """Preintegrate the IMU over (t0, t1] from the last estimate's bias (the last sample is held past the
-        newest one)."""
-        pim = gtsam.PreintegratedCombinedMeasurements(self._pim_params, gtsam.imuBias.ConstantBias(
-            self._last.b_a, self._last.b_g))
-        t_prev, reached = -math.inf, t0
-        last = None
+        """Preintegrate the IMU over (t0, t1] from the last estimate's bias (each sample covers the time since
+        the one before it; the last one is held past the newest). Over an IMU gap (a sample held for more than
+        ``ungated_after_imu_gap_s``) the noise densities are inflated by ``imu_gap_noise_inflation``: the held
+        sample is a guess, not a measurement."""
+        o = self.options
+        steps, t_prev, reached, last = [], -math.inf, t0, None
         for s in self._imu:
             a, b = max(t_prev, t0), min(s.t, t1)
             if b > a and s.t > t0:
-                pim.integrateMeasurement(s.accel_b, s.gyro_b, b - a)
+                steps.append((s, b - a))
                 reached = b
             t_prev, last = s.t, s
             if s.t >= t1:
                 break
         if reached < t1 - 1e-12 and last is not None:
-            pim.integrateMeasurement(last.accel_b, last.gyro_b, t1 - reached)
+            steps.append((last, t1 - reached))
             self.health["imu_extrapolated"] += 1
+        longest = max((dt for _, dt in steps), default=0.0)
+        self._imu_held_s = max(self._imu_held_s, longest)
+        params = self._pim_params_gap if longest > o.ungated_after_imu_gap_s else self._pim_params
+        pim = gtsam.PreintegratedCombinedMeasurements(params, gtsam.imuBias.ConstantBias(self._last.b_a,
+                                                                                          self._last.b_g))
+        for s, dt in steps:
+            pim.integrateMeasurement(s.accel_b, s.gyro_b, dt)
         return pim
 
     def _predict(self, pim, t: float) -> NavEstimate:
@@ -433,6 +449,11 @@ class Smoother:
             return cams[k]
 
         gate = o.gate_sigmas * o.pixel_sigma
+        if self._imu_held_s > o.ungated_after_imu_gap_s:
+            # bridged an IMU gap (one sample held over it): the predicted pose may be off by more than the gate,
+            # and gating would refuse every track for good; the robust loss takes the outliers instead
+            gate = math.inf
+            self.health["ungated_keyframes"] += 1
         # a re-identified map point may sit as far from its prediction as the drift it corrects (the search
         # radius): its appearance, not the gate, vouches for it
         gate_map = max(gate, o.reid_radius)

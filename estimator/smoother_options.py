@@ -91,6 +91,14 @@ class SmootherOptions:
     """Innovation gate: an observation of a landmark whose predicted reprojection misses it by more than this
     many pixel sigmas is dropped and its track ignored from then on (KLT tracks that slip off their point at
     the end of their life otherwise pull the landmark and the poses)."""
+    ungated_after_imu_gap_s: float = 0.05
+    """A keyframe whose preintegration held one IMU sample over more than this [s] (an IMU dropout bridged)
+    is not gated: a 0.3 s dropout in a 22 deg/s turn predicts the attitude 0.8 deg off, beyond the landmark
+    camera's 3 px gate, and the gate then refused every track for good (the failsafe landed)."""
+    imu_gap_noise_inflation: float = 100.0
+    """Over such a gap the preintegration's white noise densities are this many times the sensor's [-] (a held
+    sample in a 22 deg/s turn is 0.1 rad/s and 0.5 m/s^2 off: taken as a measurement, it bent the IMU chain
+    and the estimate left the tracks within 0.5 s)."""
     min_depth: float = 0.15
     """Nearest accepted landmark depth [m]."""
     max_depth: float = 20.0

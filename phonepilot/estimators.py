@@ -176,11 +176,14 @@ class VioStateSource:
 
     def _restart_after_gap(self, s: ImuSample, gap: float) -> StateEstimate:
         """The IMU was lost for gap [s]: re-initialise the 200 Hz filter at s.t from its last estimate carried at
-        constant velocity (the failsafe policy's re-initialise; the backend keeps its state and landmarks)."""
+        constant velocity, turned at the rate of s (the first sample after the gap, which the backend holds over
+        it too; a turn would otherwise leave the attitude behind by rate x gap); the failsafe policy's
+        re-initialise; the backend keeps its state and landmarks."""
         e = self.latest
-        start = NavEstimate(s.t, e.R_wb, e.p_w + e.v_w * gap, e.v_w, e.b_a, e.b_g)
+        R_wb = so3.orthonormalize(e.R_wb @ so3.exp((np.asarray(s.gyro_b, float) - e.b_g) * gap))
+        start = NavEstimate(s.t, R_wb, e.p_w + e.v_w * gap, e.v_w, e.b_a, e.b_g)
         why = (f"no IMU sample for {gap:.2f} s: the 200 Hz filter restarted from the last estimate carried at "
-               "constant velocity")
+               "constant velocity and turn rate")
         est = self._restart(start, s)
         self.monitor.reinitialised(s.t, why)
         self.latest = est

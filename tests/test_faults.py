@@ -462,6 +462,19 @@ def test_a_short_imu_dropout_is_coasted_and_reinitialised():
     assert r.faults[0]["count"] == 60 and r.faults[0]["first_s"] == pytest.approx(9.0)
 
 
+def test_a_short_imu_dropout_in_a_turn_is_bridged_at_the_turn_rate():
+    """In the bias sweep's turn (22 deg/s at 9 s): the 200 Hz filter restarts turned at the new sample's rate,
+    the smoother's keyframes over the gap are not gated and trust the held sample little. Before: the attitude
+    came out 0.8 deg off, every track was gated for good and the failsafe landed."""
+    c = FlightConfig(experiment="figure8", camera="landmarks", bias_sweep_deg=40.0,
+                     faults=({"kind": "imu_dropout", "t_start": 9.0, "duration": 0.3},)).validate()
+    _, r = _short_flight(c, 12.0)
+    L = r.log
+    assert [a["action"] for a in r.failsafe_actions] == ["reinitialise"] and r.failsafe == ""
+    err = np.linalg.norm(L["p_est"] - L["p_w"], axis=1)
+    assert err.max() < 0.1 and err[L["t"] > 9.5].max() < 0.04 and err[L["t"] > 11.0].max() < 0.03
+
+
 def test_a_gust_pushes_the_vehicle_and_the_controller_holds_it():
     gust = {"kind": "wind_gust", "t_start": 7.5, "duration": 2.0, "speed_mps": 5.0, "direction_deg": 90.0}
     c = FlightConfig(experiment="figure8", estimator="truth", faults=(gust,)).validate()
