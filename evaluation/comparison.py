@@ -202,4 +202,28 @@ def compare(entries: Sequence[dict[str, Any]], pipelines: Sequence[str], baselin
                 not_better.append(r["label"])
         summary["rows_candidate_not_better"] = not_better
         summary["rows_baseline_above_paper"] = [r["label"] for r in rows if above_paper(r, baseline)]
+    if "truth" in pipelines:
+        summary["closed_loop"] = {p: closed_loop(done, p) for p in pipelines if p != "truth"}
     return {"rows": rows, "summary": summary}
+
+
+CLOSED_LOOP_FACTOR = 1.2
+"""Issue 3's closed-loop criterion: a VIO flight's tracking RMSE is at most this times the quadrature sum of
+the truth-flown tracking RMSE and the VIO's ATE, on the same experiment and seed."""
+
+
+def closed_loop(done: dict[tuple, dict[str, Any]], pipeline: str) -> dict[str, Any]:
+    """Each completed ``pipeline`` flight against the truth-flown one of its experiment and seed: tracking
+    [m] / sqrt(truth tracking^2 + ATE^2), met when at most CLOSED_LOOP_FACTOR. done: (experiment, speed, seed,
+    estimator) -> entry, completed flights only."""
+    flights = []
+    for (x, s, n, p), e in done.items():
+        t = done.get((x, s, n, "truth"))
+        if p != pipeline or t is None or None in (e["tracking_rmse_m"], e["ate_m"], t["tracking_rmse_m"]):
+            continue
+        bound = math.hypot(t["tracking_rmse_m"], e["ate_m"])
+        ratio = e["tracking_rmse_m"] / bound if bound > 0 else math.inf
+        flights.append({"experiment": x, "speed": s, "seed": n, "tracking_m": e["tracking_rmse_m"],
+                        "truth_tracking_m": t["tracking_rmse_m"], "ate_m": e["ate_m"], "ratio": ratio,
+                        "met": ratio <= CLOSED_LOOP_FACTOR})
+    return {"flights": len(flights), "met": sum(f["met"] for f in flights), "runs": flights}

@@ -197,6 +197,12 @@ def render_html(result: dict, entries: list[dict], flights: dict, pipelines: Seq
                      f"{html.escape(', '.join(s['rows_candidate_not_better']) or 'none')}</li>")
         lines.append("<li>rows where the EKF+UKF's position RMSE exceeds the paper's: "
                      f"{html.escape(', '.join(s['rows_baseline_above_paper']) or 'none')}</li>")
+    for p, cl in (s.get("closed_loop") or {}).items():
+        misses = [f"{f['experiment']} {f['speed'] or ''} seed {f['seed']} ({f['ratio']:.2f})" for f in cl["runs"]
+                  if not f["met"]]
+        lines.append(f"<li>{html.escape(PIPELINE_NAMES.get(p, p))} closed loop: tracking within 1.2 x "
+                     f"sqrt(truth tracking^2 + ATE^2) on {cl['met']} of {cl['flights']} flights"
+                     + (f"; not on {html.escape(', '.join(misses))}" if misses else "") + "</li>")
     parts.append("<h2>Summary</h2><ul>" + "".join(lines) + "</ul>")
     parts.append("<p>Errors against the Vicon without alignment over the tracking phase, means over the seeds "
                  "that completed. 30 Hz: the VIO backend's estimates (paper: VIO); 200 Hz: the state the "

@@ -66,6 +66,20 @@ def test_compare_means_ratio_rows_and_failures():
     assert worse["summary"]["rows_baseline_above_paper"] == ["step"]
 
 
+def test_closed_loop_criterion_pairs_each_vio_flight_with_the_truth_flight_of_its_seed():
+    def m(exp, speed, seed, est, ate, tracking):
+        d = _metrics(exp, speed, seed, est, ate)
+        d["tracking"] = {"position_rmse_m": {"norm": tracking}}
+        return run_entry(d)
+    entries = [m("figure8", 1.8, 0, "truth", 0.0, 0.030), m("figure8", 1.8, 0, "smoother", 0.040, 0.059),
+               m("figure8", 1.8, 1, "truth", 0.0, 0.030), m("figure8", 1.8, 1, "smoother", 0.040, 0.061),
+               m("step", None, 0, "smoother", 0.010, 0.020)]  # no truth flight: not judged
+    cl = compare(entries, ["truth", "smoother"])["summary"]["closed_loop"]["smoother"]
+    assert cl["flights"] == 2 and cl["met"] == 1  # bound 1.2 x 50 mm = 60 mm: 59 meets it, 61 does not
+    assert [r["ratio"] for r in cl["runs"]] == pytest.approx([0.059 / 0.050, 0.061 / 0.050])
+    assert "closed_loop" not in compare(entries, ["smoother"])["summary"]
+
+
 def test_report_files_are_written_whole(tmp_path):
     folders = []
     for est, ate in (("ekf", 0.03), ("smoother", 0.01)):
