@@ -800,7 +800,11 @@ class Smoother:
         Why not ``ISAM2.jointMarginalCovariance``: the fixed lag's ordering leaves the newest keys deep in the
         Bayes tree, and the shortcuts to the root cost more than eliminating the window again with the query
         keys last (the same linear system, so the same numbers to 1e-10; measured on the landmark camera with
-        40 persistent landmarks: 7 against 14 ms median, 14 against 84 ms p99; tests/test_smoother.py)."""
+        40 persistent landmarks: 7 against 14 ms median, 14 against 84 ms p99; tests/test_smoother.py). Ordering
+        the newest keys last in iSAM2 itself (a fixed lag of our own on ISAM2 with a third constraint group) puts
+        them in the root clique but gains nothing: the problem is dense (the marginal factor of a leaving keyframe
+        spans every landmark it saw, 60-100 keys), the root clique holds most of the window, and GTSAM's
+        marginal re-eliminates the root conditional (7 ms, measured December 2026)."""
         o = self.options
         calib = [k for k, on in ((E_KEY, o.estimate_extrinsic), (D_KEY, o.estimate_time_offset)) if on]
         keys = [X(i), V(i)] + calib

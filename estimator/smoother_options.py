@@ -183,7 +183,9 @@ class SmootherOptions:
                                            gyro_bias=5e-3)
     """Sigmas of the prior placed on the last good state when a guarded update resets the smoother."""
     relinearize_threshold: float = 0.01
-    """iSAM2 relinearisation threshold."""
+    """iSAM2 relinearisation threshold. 0.05 and 0.1 cost the same per keyframe (the dense elimination, not the
+    relinearisation, is the cost) and are no more accurate: mean ATE ratio to the EKF 1.27 / 1.26 against 1.17
+    (benchmarks/bench_smoother_keyframes.py, six experiments, seeds 0-1)."""
     covariance: bool = True
     """Compute the 9x9 marginal covariance of each keyframe estimate."""
     covariance_every_s: float = 0.0
