@@ -15,21 +15,17 @@ Run: python benchmarks/bench_smoother.py [--keyframe-every K] [--extrinsic] [--t
 """
 from __future__ import annotations
 
-import os
-
-for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_v, "1")
-
-import argparse  # noqa: E402
-import json  # noqa: E402
-import sys  # noqa: E402
-import time  # noqa: E402
-from dataclasses import replace  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-import numpy as np  # noqa: E402
+import argparse
+import json
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import phonepilot  # noqa: E402,F401  (before numpy: it pins BLAS to one thread, as in a flight)
+import numpy as np  # noqa: E402
 
 from control import so3  # noqa: E402
 from estimator.smoother import Smoother, SmootherOptions  # noqa: E402

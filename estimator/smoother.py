@@ -167,7 +167,7 @@ class Smoother:
         self._i = -1  # newest keyframe index
         self._last: NavEstimate | None = None  # newest keyframe estimate (the last good state)
         self._n_frames = 0
-        self._imu_held_s = 0.0  # longest IMU sample hold in the preintegrations since the last keyframe [s]
+        self._pim_hold_s = 0.0  # longest IMU sample hold of the last preintegration (the keyframe's) [s]
         self.t_frame = -math.inf
         self.recorded: Recording | None = Recording() if o.record_graph else None
         self.health = {"tracks_used": 0, "tracks_failed": 0, "landmarks_alive": 0, "resets": 0, "last_update_ms": 0.0,
@@ -302,7 +302,6 @@ class Smoother:
             return self._keyframe(frame.t, ids, xy, pim, desc)
         finally:
             self._frame_uv = self._frame_image = None
-            self._imu_held_s = 0.0
 
     def _stamp(self, t: float, i: int) -> float:
         """The smoother's timestamp of keyframe i at time t [s]: t, or i with the window by count."""
@@ -366,9 +365,8 @@ class Smoother:
         if reached < t1 - 1e-12 and last is not None:
             steps.append((last, t1 - reached))
             self.health["imu_extrapolated"] += 1
-        longest = max((dt for _, dt in steps), default=0.0)
-        self._imu_held_s = max(self._imu_held_s, longest)
-        params = self._pim_params_gap if longest > o.ungated_after_imu_gap_s else self._pim_params
+        self._pim_hold_s = max((dt for _, dt in steps), default=0.0)
+        params = self._pim_params_gap if self._pim_hold_s > o.ungated_after_imu_gap_s else self._pim_params
         pim = gtsam.PreintegratedCombinedMeasurements(params, gtsam.imuBias.ConstantBias(self._last.b_a,
                                                                                           self._last.b_g))
         for s, dt in steps:
@@ -449,7 +447,7 @@ class Smoother:
             return cams[k]
 
         gate = o.gate_sigmas * o.pixel_sigma
-        if self._imu_held_s > o.ungated_after_imu_gap_s:
+        if self._pim_hold_s > o.ungated_after_imu_gap_s:
             # bridged an IMU gap (one sample held over it): the predicted pose may be off by more than the gate,
             # and gating would refuse every track for good; the robust loss takes the outliers instead
             gate = math.inf

@@ -105,18 +105,25 @@ def _wrap(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
+def _ground_and_takeoff(mission: Mission):
+    """(ground piece, take-off start [s], take-off piece, the take-off's end sample) of a mission that starts
+    with one ground and one take-off piece; ConfigError otherwise."""
+    names = [p[0] for p in mission.pieces]
+    if names[:2] != ["ground", "takeoff"] or names[2] == "takeoff":
+        raise ConfigError(f"the {mission.name} mission does not start with one ground and one take-off piece")
+    (_, _, ground), (_, t_to, takeoff) = mission.pieces[0], mission.pieces[1]
+    return ground, t_to, takeoff, takeoff.sample(takeoff.duration)
+
+
 def with_bias_sweep(mission: Mission, angle: float, leg_s: float) -> Mission:
     """The mission with a turn on the spot by ``angle`` [rad] and back (``leg_s`` [s] each) at the hover point
     right after its take-off; the rest of the mission follows, later by 2 leg_s."""
     pieces = mission.pieces
-    if [p[0] for p in pieces[:2]] != ["ground", "takeoff"] or pieces[2][0] == "takeoff":
-        raise ConfigError(f"mission {mission.name!r} does not start with one ground and one take-off piece")
+    _, t_to, takeoff, top = _ground_and_takeoff(mission)
     if _PEAK_OVER_MEAN * abs(angle) / leg_s > MAX_YAW_RATE:
         raise ConfigError(f"a bias sweep of {math.degrees(angle):g} deg in {leg_s:g} s turns faster than "
                           f"{MAX_YAW_RATE:g} rad/s at its peak: give bias_sweep_s >= "
                           f"{_PEAK_OVER_MEAN * abs(angle) / MAX_YAW_RATE:.1f}")
-    _, t_to, takeoff = pieces[1]
-    top = takeoff.sample(takeoff.duration)
     y0 = float(top.yaw)
     t = t_to + takeoff.duration
     out = pieces[:2] + [("hover", t, YawTurn(top.p_w, y0, y0 + angle, leg_s)),
@@ -130,12 +137,8 @@ def with_bias_sweep(mission: Mission, angle: float, leg_s: float) -> Mission:
 def from_pad(mission: Mission, config: FlightConfig, options: MissionOptions) -> Mission:
     """The mission flown from the displaced / turned pad (see the module's docstring)."""
     pieces = mission.pieces
-    names = [p[0] for p in pieces]
-    if names[:2] != ["ground", "takeoff"] or names[2] == "takeoff":
-        raise ConfigError(f"the {config.experiment} mission does not start with one ground and one take-off piece")
-    (_, _, ground), (_, t_to, takeoff) = pieces[0], pieces[1]
+    ground, t_to, takeoff, top = _ground_and_takeoff(mission)
     home = ground.p_w
-    top = takeoff.sample(takeoff.duration)
     pad = np.array([home[0] + config.pad_offset[0], home[1] + config.pad_offset[1], home[2]])
     lo, hi = flight_box(config.room)
     if np.any(pad[:2] < lo[:2] + PAD_MARGIN) or np.any(pad[:2] > hi[:2] - PAD_MARGIN):
