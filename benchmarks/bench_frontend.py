@@ -2,7 +2,8 @@
 
 Prints JSON: per mode (5-point without a rotation prior, gyro-aided 2-point with the true rotation as the prior) the
 median and p99 of wall-clock and process-CPU milliseconds per frame (median over 3 runs), the mean track count, and
-the true-geometry epipolar error of the accepted tracks, for grasp_lab and ces_stage.
+the true-geometry epipolar error of the accepted tracks, for grasp_lab and ces_stage. The tracks are refined
+against their anchors on every 5th frame, as the smoother's keyframes ask in a flight.
 Run: cd /work/main && /work/venv/bin/python benchmarks/bench_frontend.py [--frames 100]
 """
 from __future__ import annotations
@@ -11,6 +12,7 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -18,12 +20,14 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from control.so3 import from_euler_zyx  # noqa: E402
-from estimator.frontend import Frontend, epipolar_distance  # noqa: E402
+from estimator.frontend import Frontend, FrontendOptions, epipolar_distance  # noqa: E402
 from phonepilot.vio_data import intrinsics_of, render_sequence  # noqa: E402
 from sim.camera import CameraModel  # noqa: E402
 
 MODEL = CameraModel()
 DT = 1.0 / 30.0
+ANCHOR_EVERY = 5
+"""Frames between anchor refinements: the smoother's keyframes (keyframe_every 5) ask for them, as in a flight."""
 
 
 def camera_pose(t: float) -> tuple[np.ndarray, np.ndarray]:
@@ -37,9 +41,9 @@ def render(room: str, n: int) -> list[np.ndarray]:
     return render_sequence(room, [camera_pose(k * DT) for k in range(n)], MODEL, seed=0)
 
 
-def run(images: list[np.ndarray], gyro: bool) -> dict:
+def run(images: list[np.ndarray], gyro: bool, options: FrontendOptions = FrontendOptions()) -> dict:
     m = MODEL
-    fe = Frontend(intrinsics_of(m))
+    fe = Frontend(intrinsics_of(m), options)
     wall, cpu, counts, errs = [], [], [], []
     prev = None
     for k, img in enumerate(images):
@@ -49,7 +53,7 @@ def run(images: list[np.ndarray], gyro: bool) -> dict:
             R0, p0 = camera_pose((k - 1) * DT)
             R_rel = R_wc.T @ R0
         t0, c0 = time.perf_counter(), time.process_time()
-        f = fe.process(k * DT, img, R_rel if gyro else None)
+        f = fe.process(k * DT, img, R_rel if gyro else None, anchor=k % ANCHOR_EVERY == 0)
         wall.append((time.perf_counter() - t0) * 1e3)
         cpu.append((time.process_time() - c0) * 1e3)
         counts.append(len(f))
@@ -78,13 +82,26 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--frames", type=int, default=100)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--config", nargs=2, action="append", default=[], metavar=("NAME", "KWARGS"),
+                    help="a FrontendOptions variant run interleaved with the default, e.g. --config noanchor "
+                         "'anchor=False'; its entries gain cpu_ratio (its CPU median / the default's)")
     args = ap.parse_args()
+    configs = [("", FrontendOptions())] + [(name, replace(FrontendOptions(), **eval(f"dict({kw})")))  # noqa: S307
+                                           for name, kw in args.config]
     result = {"frames": args.frames, "image": [MODEL.width, MODEL.height], "target_median_ms": 6.0}
     for room in ("grasp_lab", "ces_stage"):
         images = render(room, args.frames)
         for gyro in (False, True):
-            runs = [run(images, gyro) for _ in range(args.repeats)]
-            result[f"{room}/{'gyro-2pt' if gyro else '5pt'}"] = summary(runs)
+            runs: dict[str, list] = {name: [] for name, _ in configs}
+            for _ in range(args.repeats):  # interleaved, so that the machine's load hits every variant alike
+                for name, options in configs:
+                    runs[name].append(run(images, gyro, options))
+            key = f"{room}/{'gyro-2pt' if gyro else '5pt'}"
+            result[key] = summary(runs[""])
+            for name, _ in configs[1:]:
+                result[f"{key}/{name}"] = summary(runs[name])
+                result[f"{key}/{name}"]["cpu_ratio"] = round(result[f"{key}/{name}"]["cpu_ms_median"]
+                                                             / result[key]["cpu_ms_median"], 3)
     print(json.dumps(result, indent=2))
 
 

@@ -15,7 +15,11 @@ the set up to the budget. Per frame:
    (``cv2.findEssentialMat``, identity K). With fewer tracks than a method needs RANSAC is skipped and
    ``stats['ransac_ran']`` is False; if RANSAC keeps too small a fraction, every continued track is dropped
    (a failed consensus means no track can be trusted) and only fresh corners are returned.
-4. New Shi-Tomasi corners (an absolute minimum-eigenvalue floor, so line-only scenes yield few, not weak, corners)
+4. Anchored tracks (``anchor``, estimator/track_anchor.py): on the frames the caller asks for (``process(...,
+   anchor=True)``, the smoother's keyframes), every track's KLT position is refined by aligning the patch it had
+   when its anchor was taken with an affine warp, so the frame-to-frame errors do not add up along the track;
+   tracks the alignment moves more than ``anchor_max_shift_px`` are dropped. This runs before RANSAC.
+5. New Shi-Tomasi corners (an absolute minimum-eigenvalue floor, so line-only scenes yield few, not weak, corners)
    fill grid cells that have room, strongest first, up to the budget. A corner must also be unique in its
    neighbourhood (no look-alike patch within ``distinct_radius_px``): on a repeated pattern KLT's coarse pyramid
    levels can hop to a neighbouring copy, a wrong match that the forward-backward check and the epipolar RANSAC
@@ -37,6 +41,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from estimator import track_anchor
 from estimator.types import FeatureFrame
 
 
@@ -180,6 +185,22 @@ class FrontendOptions:
     """Hypotheses of the 2-point RANSAC [100]."""
     min_inlier_fraction: float = 0.3
     """If RANSAC keeps less than this fraction of the tracks, every continued track is dropped [0.3]."""
+    anchor: bool = True
+    """Refine every tracked position by aligning the track's anchor patch with an affine warp
+    (estimator/track_anchor.py), so that the frame-to-frame KLT error does not add up along the track [True]."""
+    anchor_half: int = 7
+    """Anchor patch half side [px] [7] (15 x 15, KLT's window)."""
+    anchor_max_shift_px: float = 0.5
+    """A track whose anchored position is further than this from KLT's is dropped (the track slipped, or the
+    anchor no longer matches) [px] [0.5]."""
+    anchor_retake: float = 0.35
+    """The anchor is retaken at the refined position once the alignment residual (RMS) exceeds this fraction of
+    the anchor's own contrast (RMS about its mean): the view of the patch has changed [0.35]."""
+    anchor_max_deformation: float = 0.5
+    """The anchor is also retaken once its affine warp's linear part has a singular value outside
+    [1 / (1 + this), 1 + this] [0.5]."""
+    anchor_iterations: int = 3
+    """Most Gauss-Newton steps of the anchor alignment (started from KLT, it moves < 0.01 px after 2-3) [3]."""
     use_rotation_prior: bool = True
     """Use a given R_c1c0 to seed KLT and for the 2-point RANSAC [True]."""
     seed: int = 0
@@ -224,6 +245,7 @@ class _State:
     ids: np.ndarray  # (N,) int64
     uv: np.ndarray  # (N, 2) float32 distorted pixels
     xy: np.ndarray  # (N, 2) float64 undistorted normalised
+    anchors: track_anchor.Anchors | None  # (N) with options.anchor
 
 
 def _homog(xy: np.ndarray) -> np.ndarray:
@@ -286,24 +308,33 @@ class Frontend:
         row = np.clip((np.asarray(uv)[:, 1] + 0.5) // self._cell_h, 0, o.grid_rows - 1).astype(int)
         return row * o.grid_cols + col
 
-    def process(self, t: float, image: np.ndarray, R_c1c0: np.ndarray | None = None) -> FeatureFrame:
+    def process(self, t: float, image: np.ndarray, R_c1c0: np.ndarray | None = None,
+                anchor: bool = True) -> FeatureFrame:
         """Track, check and top up features on one frame.
 
         t: capture time [s], strictly increasing; image: (height, width) uint8 grayscale; R_c1c0: optional (3, 3)
-        rotation from the previous camera frame to this one (a gyro prior). Returns the frame's FeatureFrame.
+        rotation from the previous camera frame to this one (a gyro prior); anchor: with options.anchor, refine
+        the tracks against their anchors on this frame (a backend that uses only its keyframes' tracks passes
+        False for the other frames: their positions are then KLT's from the last refined ones, and the anchors of
+        the tracks born meanwhile are taken at the next refined frame). Returns the frame's FeatureFrame.
         Raises FrontendError (state unchanged) on bad input.
         """
         start = time.perf_counter()
         t, R = self._validate(t, image, R_c1c0)
         pyramid = image.copy()  # the Python binding takes images (it builds the pyramids itself)
         stats = dict(n_tracked=0, n_new=0, n_lost=0, n_fb_rejected=0, n_error_rejected=0, n_ransac_rejected=0,
+                     n_anchor_rejected=0, n_anchor_retaken=0,
                      ransac_ran=False, ransac_method="none", consensus_failed=False)
         ids = np.zeros(0, np.int64)
         uv = np.zeros((0, 2), np.float32)
         xy = np.zeros((0, 2))
         s = self._state
+        o = self.options
+        refine = o.anchor and anchor
+        image_f = image.astype(np.float32) if refine else None
+        anchors = None
         if s is not None and len(s.ids) > 0:
-            ids, uv, xy = self._track(s, pyramid, R, stats)
+            ids, uv, xy, anchors = self._track(s, pyramid, R, stats, image_f)
         new_uv = self._detect(image, uv)
         n_new = len(new_uv)
         new_ids = np.arange(self._next_id, self._next_id + n_new, dtype=np.int64)
@@ -312,7 +343,11 @@ class Frontend:
         ids = np.concatenate([ids, new_ids])
         uv = np.concatenate([uv, new_uv.astype(np.float32)])
         xy = np.concatenate([xy, self.intrinsics.undistort(new_uv)])
-        self._state = _State(t, pyramid, ids, uv, xy)
+        if o.anchor:
+            fresh = (track_anchor.make_anchors(image_f, new_uv, o.anchor_half) if refine
+                     else track_anchor.Anchors.pending(n_new, o.anchor_half))
+            anchors = fresh if anchors is None else track_anchor.Anchors.concat(anchors, fresh)
+        self._state = _State(t, pyramid, ids, uv, xy, anchors)
         new_desc = self._describe(image, new_uv)
         self._desc = {j: self._desc[j] for j in ids[:len(ids) - n_new].tolist()}
         self._desc.update(zip(new_ids.tolist(), new_desc))
@@ -365,8 +400,9 @@ class Frontend:
             raise FrontendError("R_c1c0 is not a rotation matrix (R^T R != I or det < 0)")
         return t, (R if self.options.use_rotation_prior else None)
 
-    def _track(self, s: _State, pyramid, R: np.ndarray | None, stats: dict):
-        """KLT forward/backward, border and error checks, then RANSAC. Returns (ids, uv float32, xy)."""
+    def _track(self, s: _State, pyramid, R: np.ndarray | None, stats: dict, image_f: np.ndarray | None):
+        """KLT forward/backward, border and error checks, the anchor refinement, then RANSAC. Returns (ids,
+        uv float32, xy, anchors or None)."""
         o, cam = self.options, self.intrinsics
         p0 = s.uv.reshape(-1, 1, 2)
         pred = p0.copy()
@@ -398,9 +434,36 @@ class Frontend:
         stats["n_error_rejected"] = int(np.sum(err_bad))
         ok &= ~err_bad
         idx = np.flatnonzero(ok)
-        xy1 = cam.undistort(p1[idx])
+        anchors = None if s.anchors is None else s.anchors.take(idx)
+        if image_f is not None and anchors is not None:
+            idx, p_idx, anchors = self._anchor(anchors, idx, p1[idx], image_f, stats)
+        else:
+            p_idx = p1[idx]
+        xy1 = cam.undistort(p_idx)
         keep = self._ransac(s.xy[idx], xy1, R, stats)
-        return s.ids[idx[keep]], p1[idx[keep]].astype(np.float32), xy1[keep]
+        return (s.ids[idx[keep]], p_idx[keep].astype(np.float32), xy1[keep],
+                None if anchors is None else anchors.take(keep))
+
+    def _anchor(self, anchors: track_anchor.Anchors, idx: np.ndarray, uv: np.ndarray, image_f: np.ndarray,
+                stats: dict):
+        """Refine the KLT positions uv (M, 2) of the tracks idx (M,) against their anchors; drop those that
+        moved more than anchor_max_shift_px and retake the anchors whose view changed. Returns (idx, uv,
+        anchors)."""
+        o = self.options
+        ref, res = track_anchor.align(image_f, uv, anchors, o.anchor_half, o.anchor_iterations)
+        pending = ~anchors.taken
+        ref[pending], res[pending] = uv[pending], 0.0
+        good = np.linalg.norm(ref - uv, axis=1) <= o.anchor_max_shift_px
+        stats["n_anchor_rejected"] = int(np.sum(~good))
+        anchors, ref, res = anchors.take(good), ref[good], res[good]
+        lo, hi = track_anchor.singular_values_2x2(anchors.linear)
+        limit = 1.0 + o.anchor_max_deformation
+        retake = (res > o.anchor_retake * anchors.contrast) | (hi > limit) | (lo < 1.0 / limit)
+        stats["n_anchor_retaken"] = int(np.sum(retake & anchors.taken))
+        retake |= ~anchors.taken
+        if retake.any():
+            anchors.replace(retake, track_anchor.make_anchors(image_f, ref[retake], o.anchor_half))
+        return idx[good], ref, anchors
 
     def _ransac(self, xy0: np.ndarray, xy1: np.ndarray, R: np.ndarray | None, stats: dict) -> np.ndarray:
         """Inlier mask (N,) of the tracks xy0 -> xy1 (normalised); fills the RANSAC entries of stats."""
@@ -411,9 +474,12 @@ class Frontend:
             mask = self._ransac_2pt(xy0, xy1, R, thr)
             stats["ransac_method"] = "2pt-gyro"
         elif R is None and n >= o.ransac_min_tracks_5pt:
-            _, m = cv2.findEssentialMat(xy0.reshape(-1, 1, 2), xy1.reshape(-1, 1, 2), np.eye(3),
-                                        method=cv2.RANSAC, prob=o.ransac_confidence, threshold=thr)
-            mask = np.zeros(n, bool) if m is None else m.ravel().astype(bool)
+            try:
+                _, m = cv2.findEssentialMat(xy0.reshape(-1, 1, 2), xy1.reshape(-1, 1, 2), np.eye(3),
+                                            method=cv2.RANSAC, prob=o.ransac_confidence, threshold=thr)
+                mask = np.zeros(n, bool) if m is None else m.ravel().astype(bool)
+            except cv2.error:  # no motion at all: OpenCV's 5-point solver asserts on its degenerate polynomial
+                mask = np.linalg.norm(xy1 - xy0, axis=1) <= thr
             stats["ransac_method"] = "5pt"
         else:
             return np.ones(n, bool)

@@ -303,6 +303,15 @@ class Smoother:
         finally:
             self._frame_uv = self._frame_image = None
 
+    def keyframe_due(self) -> bool:
+        """Whether the next frame will be a keyframe: exact under the fixed policy; True under the motion policy
+        (it decides from the frame's own tracks) and before :meth:`initialize`. A front end that refines its
+        tracks only for the frames the smoother uses asks this (estimator/frontend.py, ``anchor``)."""
+        o = self.options
+        if o.keyframe_flow > 0 or not self.initialized:
+            return True
+        return self._n_frames % o.keyframe_every == 0
+
     def _stamp(self, t: float, i: int) -> float:
         """The smoother's timestamp of keyframe i at time t [s]: t, or i with the window by count."""
         return float(i) if self.options.window_keyframes else float(t)

@@ -222,6 +222,11 @@ class VioStateSource:
             return
         self._use(frame)
 
+    def _anchor_due(self) -> bool:
+        """Whether the front end refines its tracks against their anchors on this frame (every frame here; a
+        backend that uses only keyframes narrows it)."""
+        return True
+
     def _use(self, frame) -> None:
         """One frame (stamped after the last one used, the IMU near its stamp) through the front end (an
         image) and into the backend."""
@@ -237,7 +242,7 @@ class VioStateSource:
                 R_b0b1 = self._R_at_prev_frame.T @ R_now
                 prior = self._R_bc.T @ R_b0b1.T @ self._R_bc
             self._R_at_prev_frame = R_now
-            ff = self.frontend.process(frame.t_capture, gray, prior)
+            ff = self.frontend.process(frame.t_capture, gray, prior, anchor=self._anchor_due())
             self.timing["frontend_ms"].append(float(ff.stats.get("ms", float("nan"))))
         else:  # the landmark camera's tracks
             uv = np.asarray(frame.uv, float).reshape(-1, 2)
@@ -247,22 +252,21 @@ class VioStateSource:
         self._update(ff, gray)
 
 
-SMOOTHER_IMAGE_CHANGES: dict = {"pixel_sigma": 3.0 / 228.5, "huber_k": 1.0, "gate_sigmas": 2.0,
+SMOOTHER_IMAGE_CHANGES: dict = {"pixel_sigma": 2.0 / 228.5, "huber_k": 1.0, "gate_sigmas": 2.0,
                                 "persistent_landmarks": 0}
 """What :func:`smoother_options_for_images` changes from SmootherOptions() for KLT tracks on rendered images, and
-why. Measured on recorded rendered flights (truth-controlled, seed 0: figure-8 at 0.5, 0.9, 1.8, 2.3 m/s and the
-step; seeds 1-2 at 0.9 m/s) replayed through this class as a rendered flight feeds it (images, map search on);
-ATE [mm] / position NEES, SmootherOptions() -> these: 0.9 m/s 14.6 / 9.9 -> 14.1 / 1.2, 22.9 / 25 -> 19.1 / 4.9,
-11.2 / 13 -> 16.6 / 4.4; 0.5 m/s 50.9 / 83 -> 30.3 / 4.9; 1.8 m/s 12.4 / 12.5 -> 15.1 / 1.9; 2.3 m/s
-17.6 / 24 -> 19.1 / 2.3; step 21.5 / 14.5 -> 16.7 / 1.9 (mean ATE 21.6 -> 18.7 mm).
+why. Measured on recorded rendered flights (truth-controlled figure-8s) replayed through this class as a rendered
+flight feeds it (images, map search on).
 
-- ``pixel_sigma`` 3 px: the front end's tracks drift off their points (a random walk of ~0.07 px per frame,
-  growing with image motion: estimator/ekf/options.py IMAGE_TRACK_CHANGES) and the smoother cannot model a
-  per-track walk, so the white sigma takes it. 1 / 1.5 / 2 / 4 px: max NEES over the four slow flights
-  27 / 16 / 11 / 3.9. A sigma growing with the frames since the landmark's first observation (0.07 px per
-  sqrt(frame)) on top changed nothing measurable.
-- ``gate_sigmas`` 2 (a 6 px gate): the gate is in sigmas; at 3 px and 6 sigmas (18 px) it lets the slipping
-  tracks through, which at 1.8 / 2.3 m/s costs 24.5 / 27.4 mm ATE (gate 1 sigma: 15.4 / 18.0 mm).
+- ``pixel_sigma`` 2 px. The front end's tracks are anchored (estimator/track_anchor.py): before, their error was
+  a random walk plus the patch's view change (0.4 px median, 1 px p90 after 160 frames) that the smoother cannot
+  model per track, and 3 px was needed (1 / 1.5 / 2 / 4 px gave a largest NEES of 27 / 16 / 11 / 3.9 over the
+  slow flights). With anchored tracks, ATE [mm] / position NEES at 3 / 2 / 1.5 px: 0.5 m/s seed 0 15.8 / 2.6,
+  16.6 / 3.7, 16.3 / 4.7; seed 2 11.9 / 2.0, 9.9 / 2.8, 9.5 / 3.3; 0.9 m/s seed 0 15.1 / 1.2, 12.5 / 1.4,
+  11.3 / 1.8; 1.8 m/s seed 1 22.6 / 3.0, 20.0 / 5.4, 19.0 / 7.0 (unanchored at 3 px: 41.4 / 8.6, 49.3 / 7.3,
+  18.7 / 1.8, 24.7 / 5.1). 2 px: most of the accuracy, NEES still near 3.
+- ``gate_sigmas`` 2 (a 4 px gate): the gate is in sigmas; at 3 px and 6 sigmas (18 px) it let slipping tracks
+  through, which at 1.8 / 2.3 m/s cost 24.5 / 27.4 mm ATE (gate 1 sigma: 15.4 / 18.0 mm).
 - ``huber_k`` 1.0: 0.5-2 mm better ATE than 1.5 at 3 px, NEES the same.
 - ``persistent_landmarks`` 0: ORB views of one rendered point differ too much to re-identify it, and the points
   kept in the smoother are then missing from the searched map: 0.9 m/s seed 0 ATE 14.1 mm without, 18.2 mm
@@ -300,6 +304,9 @@ class SmootherStateSource(VioStateSource):
 
     def _last_frame_t(self) -> float:
         return self.smoother.t_frame
+
+    def _anchor_due(self) -> bool:
+        return self.smoother.keyframe_due()
 
     def records(self) -> dict:
         """Also the smoother's whole graph (``Recording``, None unless options.record_graph)."""

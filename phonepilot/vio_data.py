@@ -108,6 +108,35 @@ def render_sequence(room: str, poses, model: CameraModel = CameraModel(), seed: 
         pb.disconnect(cid)
 
 
+def true_points(room: str, poses, uv: np.ndarray, model: CameraModel = CameraModel()) -> np.ndarray:
+    """World points (N, 3) [m] of ``room`` hit by rays through distorted pixels uv (N, 2) from the camera poses
+    (N of (R_wc, p_wc)); NaN where a ray hits nothing (the room's own geometry, in a pybullet client of its own)."""
+    import pybullet as pb
+
+    from sim.frames import D
+    from sim.world import RAY_GROUP
+
+    cid = pb.connect(pb.DIRECT)
+    try:
+        build_room(cid, room)
+        xy = model.pixels_to_normalised(np.asarray(uv, float).reshape(-1, 2))
+        starts, ends = [], []
+        for (R_wc, p_wc), r in zip(poses, xy):
+            d = np.asarray(R_wc) @ np.array([r[0], r[1], 1.0])
+            starts.append((D @ p_wc).tolist())
+            ends.append((D @ (p_wc + 30.0 * d / np.linalg.norm(d))).tolist())
+        out = np.full((len(xy), 3), np.nan)
+        for k in range(0, len(xy), 1000):  # pybullet's batch limit is larger; 1000 keeps each call short
+            hits = pb.rayTestBatch(starts[k:k + 1000], ends[k:k + 1000], collisionFilterMask=RAY_GROUP,
+                                   physicsClientId=cid)
+            for i, h in enumerate(hits):
+                if h[0] >= 0:
+                    out[k + i] = D @ np.asarray(h[3])
+        return out
+    finally:
+        pb.disconnect(cid)
+
+
 def fly_rendered(duration: float, seed: int = 0, speed: float = 0.9, bias_sweep_deg: float = 0.0) -> dict:
     """Fly the figure-8 on the truth with the rendered camera (without the bias sweep unless given); return the 200 Hz log, the frames as
     (t_capture [s], gray (H, W) uint8) and the take-off time [s]."""
