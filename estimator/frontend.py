@@ -9,16 +9,16 @@ the set up to the budget. Per frame:
    has too little texture (``klt_min_eig``) or that leave the image are dropped.
 2. If a gyro rotation prior ``R_c1c0`` (previous camera -> current camera) is given, it predicts where each feature
    lands (the rotation-only flow), which seeds KLT; the backward pass is seeded symmetrically.
-3. Outliers are rejected by RANSAC on undistorted normalised coordinates: with a rotation prior, a 2-point RANSAC
+3. Anchored tracks (``anchor``, estimator/track_anchor.py): on the frames the caller asks for (``process(...,
+   anchor=True)``, the smoother's keyframes), every track's KLT position is refined by aligning the patch it had
+   when its anchor was taken with an affine warp, so the frame-to-frame errors do not add up along the track;
+   tracks the alignment moves more than ``anchor_max_shift_px`` are dropped.
+4. Outliers are rejected by RANSAC on undistorted normalised coordinates: with a rotation prior, a 2-point RANSAC
    on the translation direction (the rotation is known, so two tracks fix the epipolar geometry; works from 3
    tracks and has no pure-rotation degeneracy); without one, the 5-point essential matrix
    (``cv2.findEssentialMat``, identity K). With fewer tracks than a method needs RANSAC is skipped and
    ``stats['ransac_ran']`` is False; if RANSAC keeps too small a fraction, every continued track is dropped
    (a failed consensus means no track can be trusted) and only fresh corners are returned.
-4. Anchored tracks (``anchor``, estimator/track_anchor.py): on the frames the caller asks for (``process(...,
-   anchor=True)``, the smoother's keyframes), every track's KLT position is refined by aligning the patch it had
-   when its anchor was taken with an affine warp, so the frame-to-frame errors do not add up along the track;
-   tracks the alignment moves more than ``anchor_max_shift_px`` are dropped. This runs before RANSAC.
 5. New Shi-Tomasi corners (an absolute minimum-eigenvalue floor, so line-only scenes yield few, not weak, corners)
    fill grid cells that have room, strongest first, up to the budget. A corner must also be unique in its
    neighbourhood (no look-alike patch within ``distinct_radius_px``): on a repeated pattern KLT's coarse pyramid
@@ -186,8 +186,9 @@ class FrontendOptions:
     min_inlier_fraction: float = 0.3
     """If RANSAC keeps less than this fraction of the tracks, every continued track is dropped [0.3]."""
     anchor: bool = True
-    """Refine every tracked position by aligning the track's anchor patch with an affine warp
-    (estimator/track_anchor.py), so that the frame-to-frame KLT error does not add up along the track [True]."""
+    """On the frames ``process`` is asked to (``anchor=True``), refine the tracked positions by aligning each
+    track's anchor patch with an affine warp (estimator/track_anchor.py), so that the frame-to-frame KLT error
+    does not add up along the track; a track born since the last such frame gets its anchor there [True]."""
     anchor_half: int = 7
     """Anchor patch half side [px] [7] (15 x 15, KLT's window)."""
     anchor_max_shift_px: float = 0.5
@@ -234,6 +235,15 @@ class FrontendOptions:
             raise FrontendError("ransac_confidence must be in (0, 1) and min_inlier_fraction in [0, 1]")
         if self.ransac_min_tracks_5pt < 5 or self.ransac_min_tracks_2pt < 2:
             raise FrontendError("ransac_min_tracks_5pt must be >= 5 and ransac_min_tracks_2pt >= 2")
+        if not (isinstance(self.anchor_half, int) and self.anchor_half >= 2
+                and isinstance(self.anchor_iterations, int) and self.anchor_iterations >= 1):
+            raise FrontendError(f"anchor_half must be an int >= 2 and anchor_iterations an int >= 1, got "
+                                f"{self.anchor_half!r}, {self.anchor_iterations!r}")
+        anchor_pos = dict(anchor_max_shift_px=self.anchor_max_shift_px, anchor_retake=self.anchor_retake,
+                          anchor_max_deformation=self.anchor_max_deformation)
+        bad = [k for k, v in anchor_pos.items() if not (math.isfinite(v) and v > 0)]
+        if bad:
+            raise FrontendError(f"options {bad} must be finite and > 0")
 
 
 @dataclass
@@ -434,7 +444,10 @@ class Frontend:
         stats["n_error_rejected"] = int(np.sum(err_bad))
         ok &= ~err_bad
         idx = np.flatnonzero(ok)
-        anchors = None if s.anchors is None else s.anchors.take(idx)
+        anchors = None
+        if self.options.anchor:  # (pending anchors if the state has none: options.anchor was switched on)
+            anchors = (s.anchors.take(idx) if s.anchors is not None
+                       else track_anchor.Anchors.pending(len(idx), self.options.anchor_half))
         if image_f is not None and anchors is not None:
             idx, p_idx, anchors = self._anchor(anchors, idx, p1[idx], image_f, stats)
         else:
@@ -478,8 +491,9 @@ class Frontend:
                 _, m = cv2.findEssentialMat(xy0.reshape(-1, 1, 2), xy1.reshape(-1, 1, 2), np.eye(3),
                                             method=cv2.RANSAC, prob=o.ransac_confidence, threshold=thr)
                 mask = np.zeros(n, bool) if m is None else m.ravel().astype(bool)
-            except cv2.error:  # no motion at all: OpenCV's 5-point solver asserts on its degenerate polynomial
-                mask = np.linalg.norm(xy1 - xy0, axis=1) <= thr
+            except cv2.error:  # noise-free data without translation (no motion, or a pure rotation): OpenCV's
+                return np.ones(n, bool)  # 5-point solver asserts on its degenerate polynomial; skipped, as when
+                #                          there are too few tracks (stats["ransac_ran"] stays False)
             stats["ransac_method"] = "5pt"
         else:
             return np.ones(n, bool)

@@ -4,7 +4,8 @@ Why: frame-to-frame KLT adds a small error at every frame, and a track's error i
 point. A KLT translation alone is also biased as the patch's view changes (its scale under forward motion, its
 shear under sideways motion past an oblique wall). Measured with benchmarks/bench_track_drift.py on rendered
 images of a figure-8-like motion, median / p90 error after 160 frames: KLT 0.43 / 1.0 px; the anchor aligned by
-a translation 0.41 / 1.0 px (the view change, not the walk, dominates); aligned by an affine warp 0.08 / 0.6 px.
+a translation 0.41 / 1.0 px (the view change, not the walk, dominates); aligned by an affine warp on every 5th
+frame (the smoother's keyframes) 0.08 / 0.3 px.
 The smoother cannot model either error per track, so its pixel sigma had to take them.
 
 The alignment is inverse-compositional Gauss-Newton (Baker and Matthews) on an affine warp of the anchor patch,
@@ -39,7 +40,7 @@ class Anchors:
     h_inv: np.ndarray  # (N, 6, 6) inverse Gauss-Newton Hessian of the affine warp (zeros: untextured)
     contrast: np.ndarray  # (N,) RMS of the template [grey levels]
     linear: np.ndarray  # (N, 2, 2) the warp's linear part (patch -> image; identity when taken)
-    taken: np.ndarray  # (N,) bool: False for a track whose anchor is still to be taken (rows are zeros)
+    taken: np.ndarray  # (N,) bool: False for a track whose anchor is still to be taken (zero template, h_inv)
 
     _FIELDS = ("template", "du", "dv", "h_inv", "contrast", "linear", "taken")
 
@@ -70,11 +71,14 @@ def _patches(image: np.ndarray, xy: np.ndarray, p: int) -> np.ndarray:
     """Bilinear samples (N, P*P) of image (H, W) float32 at xy (N, 2, P*P) [px] (OpenCV's convention: integer
     coordinates are pixel centres; the edge is replicated outside)."""
     n = len(xy)
-    if n == 0:
-        return np.zeros((0, p * p), np.float32)
+    out = np.zeros((n, p * p), np.float32)
     xy = np.clip(xy, -1e4, 1e4).astype(np.float32)  # a diverging warp stays finite in float32
-    return cv2.remap(image, xy[:, 0].reshape(-1, p), xy[:, 1].reshape(-1, p), cv2.INTER_LINEAR,
-                     borderMode=cv2.BORDER_REPLICATE).reshape(n, p * p)
+    step = max(1, 30000 // p)  # cv2.remap's map sides must stay below SHRT_MAX rows
+    for k in range(0, n, step):
+        c = xy[k:k + step]
+        out[k:k + step] = cv2.remap(image, c[:, 0].reshape(-1, p), c[:, 1].reshape(-1, p), cv2.INTER_LINEAR,
+                                    borderMode=cv2.BORDER_REPLICATE).reshape(len(c), p * p)
+    return out
 
 
 def make_anchors(image: np.ndarray, uv: np.ndarray, half: int) -> Anchors:
@@ -111,12 +115,14 @@ def singular_values_2x2(m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def align(image: np.ndarray, uv: np.ndarray, anchors: Anchors, half: int, iterations: int = 3,
           epsilon: float = 0.01, max_step: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
     """Refine the anchors' warps in image (H, W) float32, started at positions uv (N, 2) [px] and the anchors'
-    linear parts (updated in place). Warp parameters a1..a6 as Baker and Matthews: x' = (1 + a1) x + a3 y + a5,
-    y' = a2 x + (1 + a4) y + a6.
+    linear parts (``anchors.linear`` is replaced by the refined ones). Warp parameters a1..a6 as Baker and
+    Matthews: x' = (1 + a1) x + a3 y + a5, y' = a2 x + (1 + a4) y + a6. The iterations stop when the
+    translation step is under epsilon [px].
 
-    Returns (positions (N, 2) [px], residual (N,): RMS grey-level difference at the last warp evaluated). Tracks whose
-    anchor is untextured (singular Hessian) stay at uv; a track whose step exceeds max_step [px] has diverged
-    (position NaN, residual inf)."""
+    Returns (positions (N, 2) [px], residual (N,): RMS grey-level difference at the last warp evaluated). Tracks
+    whose anchor is untextured (singular Hessian) stay at uv with residual inf; a track whose step exceeds
+    max_step [px], or whose linear part's determinant leaves (0.1, 10), has diverged (position NaN, residual
+    inf)."""
     n, p = len(uv), 2 * half + 1
     warp = np.concatenate([anchors.linear, np.asarray(uv, np.float64)[:, :, None]], axis=2)  # (N, 2, 3)
     x, y = _grid(half)

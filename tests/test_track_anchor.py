@@ -149,3 +149,21 @@ def test_anchored_tracks_stay_on_their_points_where_klt_drifts(approach_images):
     assert len(anchored) > 100 and len(klt) > 100
     assert np.median(anchored) < 0.5 * np.median(klt), (np.median(anchored), np.median(klt))
     assert np.percentile(anchored, 90) < np.percentile(klt, 90)
+
+
+def test_many_tracks_are_aligned_in_chunks():
+    """cv2.remap limits a map's side to SHRT_MAX rows; 2500 patches of 15 x 15 need more."""
+    img = texture(8, 400)
+    uv = np.random.default_rng(9).uniform(20, 380, (2500, 2))
+    anchors = ta.make_anchors(img, uv, HALF)
+    pos, res = ta.align(img, uv + 0.3, anchors, HALF, iterations=6)
+    assert np.median(np.linalg.norm(pos - uv, axis=1)) < 0.02
+
+
+@pytest.mark.parametrize("bad", [dict(anchor_half=7.0), dict(anchor_half=1), dict(anchor_iterations=0),
+                                 dict(anchor_max_shift_px=-1.0), dict(anchor_retake=float("nan")),
+                                 dict(anchor_max_deformation=0.0)])
+def test_bad_anchor_options_are_refused(bad):
+    from estimator.frontend import FrontendError
+    with pytest.raises(FrontendError, match="anchor"):
+        FrontendOptions(**bad)
