@@ -23,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from control.so3 import from_euler_zyx  # noqa: E402
 from estimator.frontend import Frontend, FrontendOptions  # noqa: E402
-from phonepilot.vio_data import intrinsics_of, render_sequence, true_points  # noqa: E402
+from phonepilot.vio_data import intrinsics_of, render_sequence, track_errors  # noqa: E402
 from sim.camera import CameraModel  # noqa: E402
 
 MODEL = CameraModel()
@@ -43,34 +43,18 @@ def camera_pose(t: float) -> tuple[np.ndarray, np.ndarray]:
 def run(room: str, images: list[np.ndarray], options: FrontendOptions, anchor_every: int = 5) -> dict:
     fe = Frontend(intrinsics_of(MODEL), options)
     poses = [camera_pose(k * DT) for k in range(len(images))]
-    obs: dict[int, list[tuple[int, np.ndarray]]] = {}
-    cpu, counts = [], []
+    frames, cpu = [], []
     for k, img in enumerate(images):
         R_rel = poses[k][0].T @ poses[k - 1][0] if k else None
         c0 = time.process_time()
-        f = fe.process(k * DT, img, R_rel, anchor=k % anchor_every == 0)
+        frames.append(fe.process(k * DT, img, R_rel, anchor=k % anchor_every == 0))
         cpu.append((time.process_time() - c0) * 1e3)
-        counts.append(len(f))
-        for j, uv in zip(f.track_ids.tolist(), f.uv):
-            obs.setdefault(j, []).append((k, uv))
-    ids = list(obs)
-    births = [obs[j][0] for j in ids]
-    P = true_points(room, [poses[k] for k, _ in births], np.array([uv for _, uv in births]), MODEL)
-    by_age: dict[int, list[float]] = {a: [] for a in AGES}
-    for j, p_w in zip(ids, P):
-        if not np.all(np.isfinite(p_w)):
-            continue
-        k0 = obs[j][0][0]
-        for k, uv in obs[j][1:]:
-            if k - k0 in by_age:
-                R_wc, p_wc = poses[k]
-                uv_true, z = MODEL.project_world(p_w[None], R_wc, p_wc)
-                if z[0] > 0:
-                    by_age[k - k0].append(float(np.linalg.norm(uv - uv_true[0])))
-    return {"error_px": {str(a): {"median": round(float(np.median(e)), 3) if e else None,
-                                  "p90": round(float(np.percentile(e, 90)), 3) if e else None, "n": len(e)}
+    err = track_errors(room, poses, frames, MODEL)
+    by_age = {a: err[err[:, 0] == a, 2] for a in AGES}
+    return {"error_px": {str(a): {"median": round(float(np.median(e)), 3) if len(e) else None,
+                                  "p90": round(float(np.percentile(e, 90)), 3) if len(e) else None, "n": len(e)}
                          for a, e in by_age.items()},
-            "tracks_per_frame": round(float(np.mean(counts)), 1),
+            "tracks_per_frame": round(float(np.mean([len(f) for f in frames])), 1),
             "cpu_ms_median": round(float(np.median(cpu)), 2)}
 
 

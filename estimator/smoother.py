@@ -307,10 +307,13 @@ class Smoother:
         """Whether the next frame will be a keyframe: exact under the fixed policy; True under the motion policy
         (it decides from the frame's own tracks) and before :meth:`initialize`. A front end that refines its
         tracks only for the frames the smoother uses asks this (estimator/frontend.py, ``anchor``)."""
-        o = self.options
-        if o.keyframe_flow > 0 or not self.initialized:
+        if self.options.keyframe_flow > 0 or not self.initialized:
             return True
-        return self._n_frames % o.keyframe_every == 0
+        return self._fixed_keyframe(self._n_frames + 1)
+
+    def _fixed_keyframe(self, n_frames: int) -> bool:
+        """The fixed policy: whether the n_frames-th frame since :meth:`initialize` (1-based) is a keyframe."""
+        return (n_frames - 1) % self.options.keyframe_every == 0
 
     def _stamp(self, t: float, i: int) -> float:
         """The smoother's timestamp of keyframe i at time t [s]: t, or i with the window by count."""
@@ -321,7 +324,7 @@ class Smoother:
         ``keyframe_every``-th frame, or with ``keyframe_flow`` once the image moved enough (:meth:`image_flow`)."""
         o, n = self.options, self._since_kf
         if o.keyframe_flow <= 0:
-            return (self._n_frames - 1) % o.keyframe_every == 0
+            return self._fixed_keyframe(self._n_frames)
         if n >= o.keyframe_every:
             return True
         if n < o.keyframe_min_every:

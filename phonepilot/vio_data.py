@@ -137,6 +137,30 @@ def true_points(room: str, poses, uv: np.ndarray, model: CameraModel = CameraMod
         pb.disconnect(cid)
 
 
+def track_errors(room: str, poses, frames: list[FeatureFrame], model: CameraModel = CameraModel()) -> np.ndarray:
+    """How far tracks are off their true points: rows (age [frames], frame index, error [px]) (M, 3) for every
+    observation after a track's first, against the point a ray through that first observation hits in ``room``
+    (:func:`true_points`). frames[k] was seen from the camera pose poses[k] (R_wc, p_wc)."""
+    obs: dict[int, list] = {}
+    for k, f in enumerate(frames):
+        for j, uv in zip(np.asarray(f.track_ids).tolist(), np.asarray(f.uv, float)):
+            obs.setdefault(j, []).append((k, uv))
+    ids = [j for j in obs if len(obs[j]) > 1]
+    if not ids:
+        return np.zeros((0, 3))
+    P = true_points(room, [poses[obs[j][0][0]] for j in ids], np.array([obs[j][0][1] for j in ids]), model)
+    rows = []
+    for j, p_w in zip(ids, P):
+        if not np.all(np.isfinite(p_w)):
+            continue
+        k0 = obs[j][0][0]
+        for k, uv in obs[j][1:]:
+            uv_true, z = model.project_world(p_w[None], *poses[k])
+            if z[0] > 0:
+                rows.append((k - k0, k, float(np.linalg.norm(uv - uv_true[0]))))
+    return np.array(rows).reshape(-1, 3)
+
+
 def fly_rendered(duration: float, seed: int = 0, speed: float = 0.9, bias_sweep_deg: float = 0.0) -> dict:
     """Fly the figure-8 on the truth with the rendered camera (without the bias sweep unless given); return the 200 Hz log, the frames as
     (t_capture [s], gray (H, W) uint8) and the take-off time [s]."""

@@ -9,7 +9,7 @@ import pytest
 from control.so3 import from_euler_zyx
 from estimator import track_anchor as ta
 from estimator.frontend import Frontend, FrontendOptions
-from phonepilot.vio_data import intrinsics_of, render_sequence, true_points
+from phonepilot.vio_data import intrinsics_of, render_sequence, track_errors
 from sim.camera import CameraModel
 
 HALF = 7
@@ -121,31 +121,20 @@ def approach_images() -> list[np.ndarray]:
     return render_sequence("grasp_lab", [approach_pose(k * DT) for k in range(60)], MODEL, seed=0)
 
 
-def track_errors(images, options: FrontendOptions, min_age: int) -> np.ndarray:
-    """Errors [px] against the true points (rays through each track's first observation) of the observations
-    at least min_age frames after it."""
+def refined_frame_errors(images, options: FrontendOptions, min_age: int) -> np.ndarray:
+    """Errors [px] against the true points of the observations at least min_age frames after each track's
+    first, on the refined frames (every 5th: the smoother's keyframes)."""
     fe = Frontend(intrinsics_of(MODEL), options)
     poses = [approach_pose(k * DT) for k in range(len(images))]
-    obs: dict[int, list] = {}
-    for k, img in enumerate(images):
-        f = fe.process(k * DT, img, poses[k][0].T @ poses[k - 1][0] if k else None, anchor=k % 5 == 0)
-        for j, uv in zip(f.track_ids.tolist(), f.uv):
-            obs.setdefault(j, []).append((k, uv))
-    ids = [j for j in obs if len(obs[j]) > min_age]
-    P = true_points("grasp_lab", [poses[obs[j][0][0]] for j in ids], np.array([obs[j][0][1] for j in ids]), MODEL)
-    err = []
-    for j, p_w in zip(ids, P):
-        if np.all(np.isfinite(p_w)):
-            for k, uv in obs[j]:
-                if k - obs[j][0][0] >= min_age and k % 5 == 0:  # the refined frames (the smoother's keyframes)
-                    uv_true, z = MODEL.project_world(p_w[None], *poses[k])
-                    err.append(np.linalg.norm(uv - uv_true[0]))
-    return np.array(err)
+    frames = [fe.process(k * DT, img, poses[k][0].T @ poses[k - 1][0] if k else None, anchor=k % 5 == 0)
+              for k, img in enumerate(images)]
+    err = track_errors("grasp_lab", poses, frames, MODEL)
+    return err[(err[:, 0] >= min_age) & (err[:, 1] % 5 == 0), 2]
 
 
 def test_anchored_tracks_stay_on_their_points_where_klt_drifts(approach_images):
-    anchored = track_errors(approach_images, FrontendOptions(), 30)
-    klt = track_errors(approach_images, FrontendOptions(anchor=False), 30)
+    anchored = refined_frame_errors(approach_images, FrontendOptions(), 30)
+    klt = refined_frame_errors(approach_images, FrontendOptions(anchor=False), 30)
     assert len(anchored) > 100 and len(klt) > 100
     assert np.median(anchored) < 0.5 * np.median(klt), (np.median(anchored), np.median(klt))
     assert np.percentile(anchored, 90) < np.percentile(klt, 90)
