@@ -12,12 +12,16 @@ that much later. Why one would: on the pad the estimators take roll and pitch fr
 horizontal bias (0.05 m/s^2 on the phone IMU) becomes a tilt error of up to 0.3 deg (seed 0: 0.40 / 0.25 deg
 roll / pitch = -b_y / g, b_x / g), and the experiments (small tilts, constant yaw) barely separate the two on
 the rendered camera (the landmark camera's figure-8 does, by about 15 s). Turned, the bias turns with the body
-and the tilt does not. Measured, 40 deg and 4 s each way, rendered camera, smoother, seed 0: replayed on a
-truth-controlled figure-8 at 0.9 m/s the tilt error falls from 0.4 to 0.1 deg within 2 s and the orientation
-RMS over the track from 0.28 to 0.14 deg (ATE 18.7 -> 16.6 mm); but flown closed loop (``phonepilot compare
---camera render --bias-sweep 40``) the position gets worse: step ATE 19.3 -> 31.1 mm (orientation 0.50 ->
-0.62 deg), figure-8 0.5 m/s 31.4 -> 36.4 mm (orientation 0.62 -> 0.43), ces 13.7 -> 72.5 mm (the turn on the
-sparse stage leaves an 8 cm offset in the map). A 90 deg turn loses every track (failsafe landing).
+and the tilt does not. Measured closed loop, rendered camera with anchored tracks, smoother, seeds 0-2, 40 deg and 4 s
+each way (``phonepilot compare --suite paper --seeds 0,1,2 --pipelines smoother --camera render --bias-sweep
+40``, against the same command without the sweep): orientation RMS at most 0.30 deg on every step and figure-8
+flight (without: up to 0.55), worst position RMSE per axis 7.2 / 14.2 / 7.8 / 9.4 / 11.8 mm on the step and the
+figure-8 at 0.5 / 0.9 / 1.8 / 2.3 m/s (without: 15.9 / 10.5 / 9.6 / 16.6 / 15.2), mean ATE of those 15 flights
+11.2 against 14.9 mm. The slow figure-8 of seed 0 is the exception: ATE 22.9 against 14.8 mm, from a -1.3 %
+horizontal scale error that the turn's hover leaves (on the landmark camera too: the scale is weakly observed at
+0.27 m/s^2, and a batch on the data up to 33 s has -1.2 %). On the ces stage the turn loses the few landmarks:
+two of three seeds land by the failsafe (too few tracks used for 4 s). A 90 deg turn loses every track in the
+lab too. (Before the anchored tracks the turn cost position: step ATE 19.3 -> 31.1 mm.)
 """
 from __future__ import annotations
 
