@@ -79,6 +79,8 @@ class Recording:
         self.latest = gtsam.Values()
         self.keyframe_t: dict[int, float] = {}  # pose key -> time [s]
         self.same_point: dict[int, int] = {}  # re-identified landmark key -> the key of the map point's landmark
+        # per update, in order: (its keyframe's t [s], its pose key, the graph's factor count after it)
+        self.checkpoints: list[tuple[float, int, int]] = []
 
     def add(self, g: gtsam.NonlinearFactorGraph, vals: gtsam.Values, pose_t: dict[int, float],
             same_point: dict[int, int] | None = None) -> None:
@@ -88,6 +90,8 @@ class Recording:
             if not self.initial.exists(k):  # (and the calibration keys are the same after a reset)
                 self.initial.insert(k, value_of(vals, k))
         self.keyframe_t.update(pose_t)
+        for k, t in pose_t.items():
+            self.checkpoints.append((float(t), k, int(self.graph.size())))
 
 
 class Smoother:
