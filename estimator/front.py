@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
+from estimator.preintegration import integrate
 from estimator.types import ImuSample, NavEstimate
 
 
@@ -101,7 +102,7 @@ class PreintegrationFront:
     def _integrate(self, s: ImuSample, t_from: float) -> None:
         dt = s.t - t_from  # the whole interval, or its part after an anchor inside it
         if dt > 0.0:
-            self._pim.integrateMeasurement(s.accel_b, s.gyro_b, dt)
+            integrate(self._pim, s.accel_b, s.gyro_b, dt)
             self._t_integrated = s.t
 
     def state(self) -> NavEstimate | None:

@@ -38,6 +38,7 @@ from estimator.map_search import PatchSearchOptions
 from estimator.smoother_map import LandmarkMap, point_information
 from estimator.smoother_search import SEARCH_ID_BASE, MapSearcher, is_search_id
 from estimator.smoother_options import PriorSigmas, SmootherError, SmootherOptions
+from estimator.preintegration import integrate
 from estimator.smoother_persistent import PersistentLandmarks
 from estimator.types import FeatureFrame, ImuSample, NavEstimate
 
@@ -386,7 +387,7 @@ class Smoother:
         pim = gtsam.PreintegratedCombinedMeasurements(params, gtsam.imuBias.ConstantBias(self._last.b_a,
                                                                                           self._last.b_g))
         for s, dt in steps:
-            pim.integrateMeasurement(s.accel_b, s.gyro_b, dt)
+            integrate(pim, s.accel_b, s.gyro_b, dt)
         return pim
 
     def _predict(self, pim, t: float) -> NavEstimate:
