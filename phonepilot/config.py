@@ -75,7 +75,7 @@ class FlightConfig:
     """After the take-off, turn on the spot by this much [deg] in [0, MAX_BIAS_SWEEP_DEG] and back before the
     experiment (0, the default: off, the paper's missions as they are; phonepilot/experiments.py). At rest a
     horizontal accelerometer bias reads as a tilt; the turn tells them apart within about 2 s (40 deg: step and
-    figure-8 orientation RMS 0.30 deg at most, seeds 0-2, rendered), but on the sparse ces stage it loses the
+    figure-8 orientation RMS 0.27 deg at most, seeds 0-2, rendered), but on the sparse ces stage it loses the
     landmarks (measured there)."""
     bias_sweep_s: float = 4.0
     """Duration of each leg of the turn [s] in [1, 20] (4 s for 40 deg: peak 22 deg/s; at most 1 rad/s)."""

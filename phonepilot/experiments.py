@@ -12,16 +12,17 @@ that much later. Why one would: on the pad the estimators take roll and pitch fr
 horizontal bias (0.05 m/s^2 on the phone IMU) becomes a tilt error of up to 0.3 deg (seed 0: 0.40 / 0.25 deg
 roll / pitch = -b_y / g, b_x / g), and the experiments (small tilts, constant yaw) barely separate the two on
 the rendered camera (the landmark camera's figure-8 does, by about 15 s). Turned, the bias turns with the body
-and the tilt does not. Measured closed loop, rendered camera with anchored tracks, smoother, seeds 0-2, 40 deg and 4 s
-each way (``phonepilot compare --suite paper --seeds 0,1,2 --pipelines smoother --camera render --bias-sweep
-40``, against the same command without the sweep): orientation RMS at most 0.30 deg on every step and figure-8
-flight (without: up to 0.55), worst position RMSE per axis 7.2 / 14.2 / 7.8 / 9.4 / 11.8 mm on the step and the
-figure-8 at 0.5 / 0.9 / 1.8 / 2.3 m/s (without: 15.9 / 10.5 / 9.6 / 16.6 / 15.2), mean ATE of those 15 flights
-11.2 against 14.9 mm. The slow figure-8 of seed 0 is the exception: ATE 22.9 against 14.8 mm, from a -1.3 %
-horizontal scale error that the turn's hover leaves (on the landmark camera too: the scale is weakly observed at
-0.27 m/s^2, and a batch on the data up to 33 s has -1.2 %). On the ces stage the turn loses the few landmarks:
-two of three seeds land by the failsafe (too few tracks used for 4 s). A 90 deg turn loses every track in the
-lab too. (Before the anchored tracks the turn cost position: step ATE 19.3 -> 31.1 mm.)
+and the tilt does not. Measured closed loop, rendered camera with anchored tracks and the mid-interval IMU
+integration, smoother, seeds 0-2, 40 deg and 4 s each way (``phonepilot compare --suite paper --seeds 0,1,2
+--pipelines smoother --camera render --bias-sweep 40``, against the same command without it): orientation RMS
+at most 0.27 deg on every step and figure-8 flight (without: up to 0.57), worst position RMSE per axis 6.7 /
+13.9 / 8.6 / 6.4 / 9.1 mm on the step and the figure-8 at 0.5 / 0.9 / 1.8 / 2.3 m/s (without: 14.0 / 10.9 /
+8.1 / 10.2 / 6.6), mean ATE of those 15 flights 10.1 against 11.5 mm. The slow figure-8 of seed 0 is the
+exception: ATE 22.8 against 15.4 mm, a horizontal scale error left after the turn's hover (the scale is weakly
+observed at 0.27 m/s^2; on the landmark camera a batch on the data up to 33 s is as far off). On the ces stage
+the turn loses the few landmarks: one of three seeds lands by the failsafe (too few tracks used for 4 s; two of
+three before the mid-interval integration). A 90 deg turn loses every track in the lab too. (Before the
+anchored tracks the turn cost position: step ATE 19.3 -> 31.1 mm.)
 """
 from __future__ import annotations
 

@@ -10,7 +10,7 @@ adding a fault changes no other fault's draws and no sensor's noise.
 
 Kinds, their parameters [unit] (default) and ranges; **worst**: the documented worst setting, which the fault
 matrix (tests/test_fault_matrix.py) flies from 15 s into the step experiment, and which the vehicle survives:
-it completes the flight, or (camera_blackout, imu_dropout, camera_imu_offset) a failsafe lands it (README:
+it completes the flight, or (camera_blackout, imu_dropout, frame_duplicate) a failsafe lands it (README:
 Faults and failsafes, for what happens at each):
 
 - camera_blackout: t_start [s], duration [s] in (0, 30] (the issue's range: 0.2-2), mode "none" or "black"

@@ -24,11 +24,13 @@ from sim.faults import KINDS, worst_setting
 from sim.world import flight_box
 
 T_FAULT = 15.0  # s: during the step experiment's hover at 2 m, 5 s before its x jump
-OUTCOME = {"camera_blackout": "land", "imu_dropout": "land", "camera_imu_offset": "land"}  # the others complete
+OUTCOME = {"camera_blackout": "land", "imu_dropout": "land", "frame_duplicate": "land"}  # the others complete
 """What each worst setting does (README: Faults and failsafes): a 2 s blackout outlasts the 1.5 s the policy
-rides on the IMU; a 2 s IMU dropout outlasts the 0.5 s the phone coasts, and the autopilot lands; with frames
-stamped 50 ms off, the smoother (its time-offset estimation off, the default) rejects its views in the step's
-4.7 rad/s turns (uses fewer than 5 of 30-200 tracks), and the failsafe lands."""
+rides on the IMU; a 2 s IMU dropout outlasts the 0.5 s the phone coasts, and the autopilot lands; with half the
+frames duplicated for 10 s, keyframes on duplicates have their tracks gated (for good) and after the y step the
+smoother uses fewer than 5 tracks for 1.5 s, and the failsafe lands. Measured since the mid-interval IMU
+integration (estimator/preintegration.py), which also turned frames stamped 50 ms late from a landing (views
+rejected in the step's turns) into a complete flight, estimate within 26 cm."""
 
 
 def _fly(config: FlightConfig):
