@@ -32,13 +32,18 @@ class RecordingPrefix:
     same_point: dict[int, int] = field(default_factory=dict)
 
 
+def _checkpoints(recording) -> list[tuple[float, int, int]]:
+    cps = getattr(recording, "checkpoints", None)
+    if not cps:
+        raise BatchError("the recording has no checkpoints (record it with SmootherOptions(record_graph=True))")
+    return cps
+
+
 def prefix(recording, n_update: int) -> RecordingPrefix:
     """The recording as it stood after its update number n_update (0: the initialisation; index into
     ``recording.checkpoints``). Start values are the recording's (the latest estimate of each key), which only
     sets where the optimiser starts, not the optimum."""
-    cps = getattr(recording, "checkpoints", None)
-    if not cps:
-        raise BatchError("the recording has no checkpoints (record it with SmootherOptions(record_graph=True))")
+    cps = _checkpoints(recording)
     if not 0 <= n_update < len(cps):
         raise BatchError(f"update {n_update} is outside the recording's 0..{len(cps) - 1}")
     t_cut, _, n_factors = cps[n_update]
@@ -59,12 +64,9 @@ def causal_estimates(recording, every_s: float = 1.0, t_from: float = -float("in
     update, the newest keyframe of :func:`prefix` optimised at once (no covariance). Sorted by time."""
     if not every_s > 0:
         raise BatchError(f"every_s must be > 0, got {every_s}")
-    cps = getattr(recording, "checkpoints", None)
-    if not cps:
-        raise BatchError("the recording has no checkpoints (record it with SmootherOptions(record_graph=True))")
     out: list[NavEstimate] = []
     t_next = t_from
-    for n, (t, key, _) in enumerate(cps):
+    for n, (t, _, _) in enumerate(_checkpoints(recording)):
         if t < t_next:
             continue
         res = optimize_batch(prefix(recording, n), relative_tol=relative_tol)

@@ -35,10 +35,10 @@ from estimator.smoother_calib import D_KEY, E_KEY, W, CalibrationEstimate, camer
 from estimator.smoother_landmarks import Track, parallax_deg, reprojection_error, reprojection_ok, triangulate
 from estimator.frontend import CameraIntrinsics
 from estimator.map_search import PatchSearchOptions
+from estimator.preintegration import integrate
 from estimator.smoother_map import LandmarkMap, point_information
 from estimator.smoother_search import SEARCH_ID_BASE, MapSearcher, is_search_id
 from estimator.smoother_options import PriorSigmas, SmootherError, SmootherOptions
-from estimator.preintegration import integrate
 from estimator.smoother_persistent import PersistentLandmarks
 from estimator.types import FeatureFrame, ImuSample, NavEstimate
 
