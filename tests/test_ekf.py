@@ -339,11 +339,14 @@ def test_drifting_tracks_are_consistent_with_the_drift_model(noisy):
 
 
 def test_image_options_change_only_the_track_noise():
-    """EkfOptions.for_images() is the defaults with the measured KLT noise (larger pixel sigma, the drift on);
-    changes on top win; a negative drift is refused."""
+    """EkfOptions.for_images() is the defaults with the measured KLT noise (larger pixel sigma, the drift on) and
+    a depth prior as weak against it as the default one against the landmark camera's noise; changes on top win;
+    a negative drift is refused."""
     o, d = EkfOptions.for_images(), EkfOptions()
     assert o.track_drift_sigma > 0 and o.pixel_sigma > d.pixel_sigma
-    assert replace(o, pixel_sigma=d.pixel_sigma, track_drift_sigma=0.0, track_drift_per_motion=0.0) == d
+    assert o.pixel_sigma / o.triangulation_rho_sigma == pytest.approx(d.pixel_sigma / d.triangulation_rho_sigma)
+    assert replace(o, pixel_sigma=d.pixel_sigma, track_drift_sigma=0.0, track_drift_per_motion=0.0,
+                   triangulation_rho_sigma=d.triangulation_rho_sigma) == d
     assert EkfOptions.for_images(max_slam=3).max_slam == 3
     with pytest.raises(EkfError, match="track_drift_sigma"):
         EkfOptions(track_drift_sigma=-1e-3)

@@ -187,18 +187,29 @@ class EkfOptions:
 
 IMAGE_TRACK_CHANGES: dict = {
     "pixel_sigma": 2.0 / 228.5,
-    "track_drift_sigma": 0.02 / 228.5,
-    "track_drift_per_motion": 0.05 / 228.5 ** 0.5,
+    "track_drift_sigma": 0.005 / 228.5,
+    "track_drift_per_motion": 0.0125 / 228.5 ** 0.5,
+    "triangulation_rho_sigma": 4.0,
 }
 """What :meth:`EkfOptions.for_images` changes from the landmark camera's defaults, and why. Measured on recorded
-rendered-camera figure-8 flights (320 x 240, fx 228.5 px) replayed through the EKF as phonepilot's EkfStateSource
-feeds it (offline replays, seeds 0-2 at 0.9 m/s and seed 0 at 0.5 m/s; ATE [mm] and position NEES):
+rendered-camera figure-8 flights (320 x 240, fx 228.5 px; truth-controlled, phonepilot.vio_data.fly_rendered)
+replayed through the EKF as phonepilot's EkfStateSource feeds it (ATE [mm] and position NEES from the take-off):
 
-- ``track_drift_sigma`` 0.02 px per frame and ``track_drift_per_motion`` 0.05 px per sqrt(px) of image path: the
-  front end's KLT tracks drift off their point (variogram of their error against the true points: 0.07 px per
-  frame on average, growing with the track's image motion, 0.36 px after 20 frames). Without a drift model the
-  SLAM features, held for hundreds of frames, read the drift as motion (NEES 28 at 0.9 m/s). With it: 0.9 m/s
-  21 / 29 / 19 mm, NEES 2.9 / 2.8 / 1.7; 0.5 m/s 59 mm, NEES 5.0 (76 mm, NEES 6.2 with a constant 0.07 px drift).
+- ``triangulation_rho_sigma`` 4 / m: the inverse-depth prior's weight against an observation goes as
+  (pixel_sigma / triangulation_rho_sigma)^2, so with 2 px tracks the landmark camera's 1 / m pulled 16 times as
+  hard and put low-parallax tracks near the prior's 3 m. On the slow figure-8 that read as a scale error: seed 0
+  at 0.5 m/s had its trajectory 3 % too large and tilted 3 deg in x-z (a linear fit of the error on the true
+  position: diagonal +3.1 / +3.6 / +2.5 %). 4 / m gives the prior the same weight against a 2 px observation as
+  1 / m against 0.5 px. Measured (December 2026, with the drift below): 0.5 m/s seed 0 ATE 66 -> 28.6 mm (NEES
+  8.0 -> 1.9), 0.9 m/s seed 0 29.4 -> 14.5 mm (NEES 2.3 -> 1.1); 10 / m gives the same (28.7, 14.4 mm).
+- ``track_drift_sigma`` 0.005 px per frame and ``track_drift_per_motion`` 0.0125 px per sqrt(px) of image path:
+  the residual random walk of the front end's anchored tracks (estimator/track_anchor.py: 0.08 px median after
+  160 frames, where frame-to-frame KLT drifted 0.43 px; the un-anchored tracks needed 0.02 px and 0.05 px per
+  sqrt(px), four times these). Without a drift model the SLAM features, held for hundreds of frames, read a
+  drift as motion (NEES 28 at 0.9 m/s before the anchors). With the prior above, no drift model at all gives
+  about the same (0.5 / 0.9 m/s seed 0: 28.5 / 14.1 mm); the old, four times larger one alone gave 86 mm at
+  0.5 m/s, the smaller one alone 66 mm, the prior alone 59 mm.
 - ``pixel_sigma`` 2 px: the white part of the tracks' error, inflated for what the model leaves out (sub-pixel
-  interpolation bias, the patch's perspective change). 1 px: NEES 3.4-10 at about the same ATE; 1.5 px: 1.8-7.1.
+  interpolation bias, the patch's perspective change). Measured before the anchored tracks: 1 px NEES 3.4-10 at
+  about the same ATE; 1.5 px: 1.8-7.1.
 """
