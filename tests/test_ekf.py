@@ -338,7 +338,7 @@ def test_drifting_tracks_are_consistent_with_the_drift_model(noisy):
     assert np.linalg.norm(res[True][0]) < 0.6 * np.linalg.norm(res[False][0]), res
 
 
-def test_image_options_change_only_the_track_noise():
+def test_image_options_change_the_track_noise_and_the_depth_prior():
     """EkfOptions.for_images() is the defaults with the measured KLT noise (larger pixel sigma, the drift on) and
     a depth prior as weak against it as the default one against the landmark camera's noise; changes on top win;
     a negative drift is refused."""
