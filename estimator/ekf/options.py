@@ -204,7 +204,7 @@ replayed through the EKF as phonepilot's EkfStateSource feeds it (ATE [mm] and p
   8.0 -> 1.9); against the old options (1 / m and the old drift), 0.9 m/s seed 0 29.4 -> 14.5 mm (NEES 2.3 ->
   1.1); 10 / m gives the same (28.7, 14.4 mm). Closed loop (``phonepilot compare --camera render``, seeds 0-2,
   18 flights): mean ATE 32.5 -> 23.2 mm, position NEES 4.6 -> 2.1; the 0.5 m/s figure-8 stays at 43 / 49 mm in
-  x / y, its yaw drifting by up to 3 deg over the 100 s flight.
+  x / y, its yaw drifting by up to 3.5 deg over the 100 s flight.
 - ``track_drift_sigma`` 0.005 px per frame and ``track_drift_per_motion`` 0.0125 px per sqrt(px) of image path:
   the residual random walk of the front end's anchored tracks (estimator/track_anchor.py: 0.08 px median after
   160 frames, where frame-to-frame KLT drifted 0.43 px; the un-anchored tracks needed 0.02 px and 0.05 px per
