@@ -185,11 +185,13 @@ class EkfOptions:
             raise EkfError(f"min_depth {self.min_depth} must be below max_depth {self.max_depth}")
 
 
+_IMAGE_PIXEL_SIGMA = 2.0 / 228.5
 IMAGE_TRACK_CHANGES: dict = {
-    "pixel_sigma": 2.0 / 228.5,
+    "pixel_sigma": _IMAGE_PIXEL_SIGMA,
     "track_drift_sigma": 0.005 / 228.5,
     "track_drift_per_motion": 0.0125 / 228.5 ** 0.5,
-    "triangulation_rho_sigma": 4.0,
+    # the default prior's weight against an observation, kept: 1 / m * (2 px / 0.5 px) = 4 / m
+    "triangulation_rho_sigma": EkfOptions.triangulation_rho_sigma * _IMAGE_PIXEL_SIGMA / EkfOptions.pixel_sigma,
 }
 """What :meth:`EkfOptions.for_images` changes from the landmark camera's defaults, and why. Measured on recorded
 rendered-camera figure-8 flights (320 x 240, fx 228.5 px; truth-controlled, phonepilot.vio_data.fly_rendered)
